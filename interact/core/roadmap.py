@@ -1,0 +1,343 @@
+"""Road map: lanes with their graph, the drivable area, and rasters for fast batched queries.
+
+The map is the scene's world frame. A lane's polygon is the ribbon of half-width ``width/2``
+around its centreline. The drivable area is the union of all lane polygons and the extra
+``areas`` polygons (junction interiors, shoulders, parking). Planning code queries the map
+through rasters built once per map (and cached on the instance):
+
+* ``lane_slots`` (H, W, 4) int16: indices of up to four lanes whose polygon contains the cell
+  centre (-1 = empty slot) - point-in-lane-polygon in O(1) for PDM's area flags;
+* ``drivable`` (H, W) bool and ``sdf`` (H, W) float32, the signed distance [m] to the drivable
+  area boundary (positive outside, negative inside) - the continuous off-road term;
+* ``speed_limit`` (H, W) float32, the highest limit of the lanes in the cell (nuPlan takes the
+  maximum of the adjacent limits on connectors), NaN off-lane.
+
+Cell membership is decided at cell centres with the lane locally linearised around densely
+sampled centreline points, so it is exact up to the curvature error at the raster resolution
+(default 0.2 m, well inside nuPlan's 0.3 m drivable-area tolerance).
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numpy as np
+from scipy import ndimage
+
+from interact.core.geometry import (
+    interpolate_polyline,
+    points_in_polygon,
+    polyline_arclength,
+    polyline_heading,
+    project_to_polyline,
+)
+
+MAX_LANES_PER_CELL = 4
+MAX_RASTER_CELLS = 12_000_000  # bounds memory (~170 MB) on very large maps by coarsening
+
+
+class LaneKind(enum.IntEnum):
+    """What a lane is: a normal driving lane, a connector through a junction, or a crossing."""
+
+    DRIVING = 0
+    CONNECTOR = 1
+    CROSSING = 2
+
+
+@dataclass(frozen=True)
+class Lane:
+    """One lane. ``centerline`` (P, 2) [m] in driving direction, ``width`` (P,) [m].
+
+    ``left`` / ``right`` are same-direction neighbours a lane change can reach; ``opposite`` is the
+    adjacent lane of the opposite direction (to the left in right-hand traffic).
+    """
+
+    id: str
+    centerline: np.ndarray
+    width: np.ndarray
+    speed_limit: float
+    """[m/s]."""
+    kind: LaneKind = LaneKind.DRIVING
+    left: str | None = None
+    right: str | None = None
+    opposite: str | None = None
+    successors: tuple[str, ...] = ()
+    predecessors: tuple[str, ...] = ()
+
+    @cached_property
+    def arclength(self) -> np.ndarray:
+        """Cumulative arc length (P,) [m]."""
+        return polyline_arclength(self.centerline)
+
+    @cached_property
+    def heading(self) -> np.ndarray:
+        """Per-point heading (P,) [rad]."""
+        return polyline_heading(self.centerline)
+
+    @property
+    def length(self) -> float:
+        return float(self.arclength[-1])
+
+    def boundaries(self) -> tuple[np.ndarray, np.ndarray]:
+        """Left and right boundary polylines (P, 2) from the vertex normals."""
+        normal = np.stack([-np.sin(self.heading), np.cos(self.heading)], axis=-1)
+        half = 0.5 * self.width[:, None]
+        return self.centerline + half * normal, self.centerline - half * normal
+
+    @cached_property
+    def polygon(self) -> np.ndarray:
+        """Lane polygon ring (2P, 2): left boundary forward, right boundary backward."""
+        left, right = self.boundaries()
+        return np.concatenate([left, right[::-1]], axis=0)
+
+
+@dataclass(frozen=True)
+class Grid:
+    """Axis-aligned raster: cell (i, j) has its centre at ``(x0 + (j + .5) res, y0 + (i + .5) res)``."""
+
+    x0: float
+    y0: float
+    resolution: float
+    shape: tuple[int, int]
+
+    def cell_of(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Row, column (clipped) and an in-bounds mask for points (..., 2)."""
+        col = np.floor((xy[..., 0] - self.x0) / self.resolution).astype(np.int64)
+        row = np.floor((xy[..., 1] - self.y0) / self.resolution).astype(np.int64)
+        inside = (row >= 0) & (row < self.shape[0]) & (col >= 0) & (col < self.shape[1])
+        return np.clip(row, 0, self.shape[0] - 1), np.clip(col, 0, self.shape[1] - 1), inside
+
+    def centers(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        return np.stack(
+            [self.x0 + (cols + 0.5) * self.resolution, self.y0 + (rows + 0.5) * self.resolution], axis=-1
+        )
+
+
+@dataclass(frozen=True)
+class MapRaster:
+    """Rasterised map layers (see the module docstring)."""
+
+    grid: Grid
+    lane_slots: np.ndarray
+    drivable: np.ndarray
+    sdf: np.ndarray
+    speed_limit: np.ndarray
+
+
+@dataclass(frozen=True)
+class RoadMap:
+    """Lanes keyed by id (insertion order is the lane index), extra drivable ``areas`` (polygons
+    (V, 2)), and ``crosswalks`` (polygons) where the source has them."""
+
+    lanes: Mapping[str, Lane]
+    areas: tuple[np.ndarray, ...] = ()
+    crosswalks: tuple[np.ndarray, ...] = ()
+    resolution: float = 0.2
+    """Raster cell size [m] for lane membership, drivable area and its signed distance."""
+    metadata: dict = field(default_factory=dict)
+
+    # ------------------------------------------------------------------ graph
+    @cached_property
+    def lane_ids(self) -> tuple[str, ...]:
+        return tuple(self.lanes)
+
+    @cached_property
+    def lane_index(self) -> dict[str, int]:
+        return {lane_id: i for i, lane_id in enumerate(self.lanes)}
+
+    @property
+    def drivable_polygons(self) -> tuple[np.ndarray, ...]:
+        """All polygons whose union is the drivable area: lane polygons then extra areas."""
+        return tuple(lane.polygon for lane in self.lanes.values()) + tuple(self.areas)
+
+    def roadblock(self, lane_ids: Iterable[str]) -> set[str]:
+        """The lanes reachable from ``lane_ids`` through same-direction neighbours (PDM's
+        "on-route" roadblock lanes)."""
+        out: set[str] = set()
+        stack = [i for i in lane_ids if i in self.lanes]
+        while stack:
+            lane_id = stack.pop()
+            if lane_id in out:
+                continue
+            out.add(lane_id)
+            lane = self.lanes[lane_id]
+            stack.extend(n for n in (lane.left, lane.right) if n is not None and n in self.lanes)
+        return out
+
+    def follow(self, lane_id: str, distance: float, prefer: Iterable[str] = ()) -> list[str]:
+        """Lane ids from ``lane_id`` forward along successors until ``distance`` [m] is covered.
+
+        At a fork the successor in ``prefer`` (e.g. the route) wins, else the straightest one.
+        """
+        prefer = set(prefer)
+        chain = [lane_id]
+        covered = self.lanes[lane_id].length
+        while covered < distance:
+            lane = self.lanes[chain[-1]]
+            options = [s for s in lane.successors if s in self.lanes and s not in chain]
+            if not options:
+                break
+            preferred = [s for s in options if s in prefer]
+            if preferred:
+                nxt = preferred[0]
+            else:
+                end_heading = lane.heading[-1]
+                nxt = min(options, key=lambda s: abs(np.angle(np.exp(1j * (self.lanes[s].heading[0] - end_heading)))))
+            chain.append(nxt)
+            covered += self.lanes[nxt].length
+        return chain
+
+    def chain_polyline(self, lane_ids: Iterable[str]) -> tuple[np.ndarray, np.ndarray]:
+        """Concatenated centreline (P, 2) and its arc length (P,) of consecutive lanes."""
+        parts: list[np.ndarray] = []
+        for lane_id in lane_ids:
+            pts = self.lanes[lane_id].centerline
+            if parts and np.hypot(*(parts[-1][-1] - pts[0])) < 1e-3:
+                pts = pts[1:]
+            parts.append(pts)
+        xy = np.concatenate(parts, axis=0)
+        keep = np.concatenate([[True], np.hypot(*np.diff(xy, axis=0).T) > 1e-6])
+        xy = xy[keep]
+        return xy, polyline_arclength(xy)
+
+    def nearest_lane(self, xy: np.ndarray, heading: float | None = None, candidates: Iterable[str] | None = None) -> tuple[str, float]:
+        """Lane closest to a point (2,), preferring lanes that contain it and match ``heading``.
+
+        Returns ``(lane_id, distance)`` where distance [m] is to the lane polygon (0 inside).
+        """
+        ids = list(self.lanes) if candidates is None else [c for c in candidates if c in self.lanes]
+        best, best_key, best_dist = None, None, np.inf
+        for lane_id in ids:
+            lane = self.lanes[lane_id]
+            s, lat = project_to_polyline(xy[None], lane.centerline, lane.arclength)
+            s, lat = float(s[0]), float(lat[0])
+            s_clamped = min(max(s, 0.0), lane.length)
+            half_w = 0.5 * float(np.interp(s_clamped, lane.arclength, lane.width))
+            pos, _ = interpolate_polyline(lane.centerline, lane.arclength, np.array([s_clamped]))
+            dist = max(float(np.hypot(*(pos[0] - xy))) - half_w, 0.0) if s != s_clamped else max(abs(lat) - half_w, 0.0)
+            err = 0.0
+            if heading is not None:
+                lane_heading = float(np.interp(s_clamped, lane.arclength, np.unwrap(lane.heading)))
+                err = abs(float(np.angle(np.exp(1j * (heading - lane_heading)))))
+            key = (round(dist, 1), err if heading is not None else abs(lat), abs(lat))
+            if best_key is None or key < best_key:
+                best, best_key, best_dist = lane_id, key, dist
+        if best is None:
+            raise KeyError("the map has no lanes")
+        return best, best_dist
+
+    # ------------------------------------------------------------------ rasters
+    @cached_property
+    def raster(self) -> MapRaster:
+        """Lane-membership, drivable-area, signed-distance and speed-limit rasters (built once)."""
+        return _build_raster(self)
+
+    def lanes_at(self, xy: np.ndarray) -> np.ndarray:
+        """Indices (..., 4) of the lanes whose polygon contains each point (-1 = none)."""
+        r = self.raster
+        row, col, inside = r.grid.cell_of(xy)
+        slots = r.lane_slots[row, col]
+        return np.where(inside[..., None], slots, -1)
+
+    def is_drivable(self, xy: np.ndarray) -> np.ndarray:
+        """Whether points (..., 2) lie in the drivable area."""
+        r = self.raster
+        row, col, inside = r.grid.cell_of(xy)
+        return r.drivable[row, col] & inside
+
+    def signed_distance(self, xy: np.ndarray) -> np.ndarray:
+        """Bilinear signed distance [m] to the drivable-area boundary (positive outside)."""
+        r = self.raster
+        g = r.grid
+        fx = (xy[..., 0] - g.x0) / g.resolution - 0.5
+        fy = (xy[..., 1] - g.y0) / g.resolution - 0.5
+        cx = np.clip(fx, 0.0, g.shape[1] - 1.0)
+        cy = np.clip(fy, 0.0, g.shape[0] - 1.0)
+        j0 = np.minimum(np.floor(cx).astype(np.int64), g.shape[1] - 2)
+        i0 = np.minimum(np.floor(cy).astype(np.int64), g.shape[0] - 2)
+        wx, wy = cx - j0, cy - i0
+        s = r.sdf
+        val = (
+            s[i0, j0] * (1 - wx) * (1 - wy)
+            + s[i0, j0 + 1] * wx * (1 - wy)
+            + s[i0 + 1, j0] * (1 - wx) * wy
+            + s[i0 + 1, j0 + 1] * wx * wy
+        )
+        # Beyond the raster (which has a margin of non-drivable cells) add the distance outside.
+        outside = np.hypot(fx - cx, fy - cy) * g.resolution
+        return val + outside
+
+    def speed_limit_at(self, xy: np.ndarray, default: float) -> np.ndarray:
+        """Speed limit [m/s] at points (...): highest limit of the lanes there, else ``default``."""
+        r = self.raster
+        row, col, inside = r.grid.cell_of(xy)
+        v = r.speed_limit[row, col]
+        return np.where(inside & np.isfinite(v), v, default)
+
+
+def _build_raster(road: RoadMap) -> MapRaster:
+    polys = road.drivable_polygons
+    if not polys:
+        raise ValueError("cannot rasterise a map without lanes or areas")
+    pts = np.concatenate(polys, axis=0)
+    margin = 5.0
+    lo = pts.min(axis=0) - margin
+    hi = pts.max(axis=0) + margin
+    res = road.resolution
+    extent = hi - lo
+    if extent[0] * extent[1] / res**2 > MAX_RASTER_CELLS:
+        res = float(np.sqrt(extent[0] * extent[1] / MAX_RASTER_CELLS))
+    shape = (int(np.ceil(extent[1] / res)), int(np.ceil(extent[0] / res)))
+    grid = Grid(float(lo[0]), float(lo[1]), res, shape)
+
+    slots = np.full(shape + (MAX_LANES_PER_CELL,), -1, dtype=np.int16)
+    speed = np.full(shape, np.nan, dtype=np.float32)
+    for index, lane in enumerate(road.lanes.values()):
+        rows, cols = _lane_cells(lane, grid)
+        if rows.size == 0:
+            continue
+        cell_slots = slots[rows, cols]
+        free = np.argmax(cell_slots == -1, axis=1)
+        has_free = cell_slots[np.arange(len(rows)), free] == -1
+        slots[rows[has_free], cols[has_free], free[has_free]] = index
+        speed[rows, cols] = np.fmax(speed[rows, cols], lane.speed_limit)
+    drivable = slots[..., 0] >= 0
+    for poly in road.areas:
+        r0, c0, _ = grid.cell_of(poly.min(axis=0))
+        r1, c1, _ = grid.cell_of(poly.max(axis=0))
+        rr, cc = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
+        inside = points_in_polygon(grid.centers(rr, cc), poly)
+        drivable[rr[inside], cc[inside]] = True
+    inside_dist = ndimage.distance_transform_edt(drivable) * res
+    outside_dist = ndimage.distance_transform_edt(~drivable) * res
+    sdf = np.where(drivable, -(inside_dist - 0.5 * res), outside_dist - 0.5 * res).astype(np.float32)
+    return MapRaster(grid, slots, drivable, sdf, speed)
+
+
+def _lane_cells(lane: Lane, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Unique raster cells whose centre lies in the lane polygon."""
+    res = grid.resolution
+    step = 0.5 * res
+    s = np.arange(0.0, lane.length + step, step)
+    s[-1] = min(s[-1], lane.length)
+    centre, heading = interpolate_polyline(lane.centerline, lane.arclength, s)
+    half_w = 0.5 * np.interp(s, lane.arclength, lane.width)
+    max_half = float(half_w.max()) + res
+    offsets = np.arange(-max_half, max_half + step, step)
+    tangent = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+    normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
+    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]  # (S, O, 2)
+    rows, cols, ok = grid.cell_of(samples)
+    cell_centre = grid.centers(rows, cols)
+    rel = cell_centre - centre[:, None, :]
+    along = s[:, None] + np.einsum("sod,sd->so", rel, tangent)
+    lateral = np.einsum("sod,sd->so", rel, normal)
+    # Centre is in the lane if it projects inside the lane's span and within the local half-width,
+    # judged from the sample whose tangent it was linearised around (only near-perpendicular ones).
+    near = np.abs(np.einsum("sod,sd->so", rel, tangent)) <= 0.75 * res
+    inside = ok & near & (along >= 0.0) & (along <= lane.length) & (np.abs(lateral) <= half_w[:, None])
+    flat = np.unique(rows[inside] * grid.shape[1] + cols[inside])
+    return flat // grid.shape[1], flat % grid.shape[1]
