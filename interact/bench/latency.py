@@ -1,0 +1,50 @@
+"""Planner latency on the reference scene, with PDM-Closed measured in the same process.
+
+Runs of the planner under test and of PDM-Closed are interleaved, so both see the same machine
+load; medians and 95th percentiles are reported per stage, plus the ratio of the medians.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from tqdm import tqdm
+
+from interact.core.types import Scene
+from interact.planning.registry import make_planner
+
+
+def measure_latency(
+    scene: Scene, planner: str = "interact", predictor: str = "cv", repeat: int = 30, warmup: int = 3,
+    seed: int = 0, progress: bool = True,
+) -> dict:
+    """Per-stage median / p95 [ms] of ``planner`` and PDM-Closed's median on ``scene``."""
+    under_test = make_planner(planner, predictor=predictor, seed=seed)
+    baseline = make_planner("pdm-closed")
+    for _ in range(warmup):
+        under_test.plan(scene)
+        baseline.plan(scene)
+    stages: dict[str, list[float]] = {}
+    wall, base_wall = [], []
+    fallbacks = 0
+    for _ in tqdm(range(repeat), desc=f"latency {planner}", disable=not progress, leave=False):
+        t = time.perf_counter()
+        result = under_test.plan(scene)
+        wall.append(1e3 * (time.perf_counter() - t))
+        fallbacks += int(result.fell_back)
+        for name, value in result.timings_ms.items():
+            stages.setdefault(name, []).append(value)
+        t = time.perf_counter()
+        baseline.plan(scene)
+        base_wall.append(1e3 * (time.perf_counter() - t))
+    out: dict = {"planner": planner, "predictor": predictor, "repeat": repeat, "num_agents": scene.agents.num}
+    for name, values in stages.items():
+        out[f"{name}_ms"] = float(np.median(values))
+        out[f"{name}_p95_ms"] = float(np.percentile(values, 95))
+    out["wall_ms"] = float(np.median(wall))
+    out["pdm_closed_ms"] = float(np.median(base_wall))
+    out["pdm_closed_p95_ms"] = float(np.percentile(base_wall, 95))
+    out["ratio_to_pdm_closed"] = out["wall_ms"] / out["pdm_closed_ms"]
+    out["fallbacks"] = fallbacks
+    return out

@@ -1,0 +1,95 @@
+"""Anchor generation (paper Sec. III-A): Bézier joins, speed profiles, feasibility, diversity."""
+
+import numpy as np
+import pytest
+
+from interact.core.control import LQRConfig
+from interact.core.dynamics import StateIndex, rollout, state_from_ego
+from interact.planning.anchors import (
+    AnchorConfig,
+    bezier_join,
+    candidate_paths,
+    farthest_point_sampling,
+    generate_anchors,
+    speed_profile,
+)
+from interact.planning.cem import CEMConfig
+from interact.scenes.synthetic import load_reference_scene
+
+U_MIN, U_MAX = np.array(CEMConfig().u_min), np.array(CEMConfig().u_max)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    return load_reference_scene()
+
+
+@pytest.fixture(scope="module")
+def anchors(reference):
+    # Rank by progress along +x only: anchor selection itself is what is tested here.
+    return generate_anchors(reference, lambda x: x[..., -1, 0] - x[..., 0, 0], AnchorConfig(), U_MIN, U_MAX,
+                            reference.vehicle, LQRConfig())
+
+
+def test_speed_profile_eq1():
+    v, s = speed_profile(10.0, np.array([3.0, 10.0, 15.0]), 40, accel=1.5, decel=3.0)
+    assert v.shape == (3, 41)
+    np.testing.assert_allclose(np.diff(v[0, :8]), -0.3)  # constant deceleration ...
+    assert v[0, -1] == pytest.approx(3.0)  # ... until the target, then hold
+    np.testing.assert_allclose(v[1], 10.0)
+    np.testing.assert_allclose(np.diff(v[2, :10]), 0.15)
+    assert v[2].max() == pytest.approx(15.0)
+    np.testing.assert_allclose(np.diff(s, axis=1), v[:, 1:] * 0.1)  # Eq. 2
+
+
+def test_bezier_join_endpoints_and_tangents():
+    start, end = np.array([0.0, 0.0, 0.0]), np.array([20.0, 3.5, 0.0])
+    curve = bezier_join(start, end, num=101)
+    np.testing.assert_allclose(curve[0], start[:2])
+    np.testing.assert_allclose(curve[-1], end[:2])
+    d0, d1 = curve[1] - curve[0], curve[-1] - curve[-2]
+    assert abs(np.arctan2(d0[1], d0[0])) < 1e-6 and abs(np.arctan2(d1[1], d1[0])) < 1e-6
+    assert np.all(np.diff(curve[:, 0]) > 0)
+
+
+def test_candidate_paths_cover_lanes_and_merges(reference):
+    paths = candidate_paths(reference, AnchorConfig())
+    lanes = {p[0] for p in paths}
+    # Ego on the right lane (ends ahead): own lane and its left neighbour (= the route lane).
+    assert len(lanes) == 2
+    assert len(paths) == 2 * len(AnchorConfig().join_times)
+    for _, _, xy, s, _ in paths:
+        np.testing.assert_allclose(xy[0], [reference.ego.x, reference.ego.y])
+        assert np.all(np.diff(s) > 0)
+
+
+def test_anchors_feasible_reproducible_and_diverse(anchors, reference):
+    n = AnchorConfig().num_anchors
+    assert anchors.states.shape == (n, 41, 7) and anchors.controls.shape == (n, 40, 2)
+    # The kept controls reproduce the anchors exactly (the CEM warm start relies on it).
+    np.testing.assert_allclose(rollout(state_from_ego(reference.ego), anchors.controls, reference.vehicle),
+                               anchors.states, atol=1e-9)
+    assert np.all(anchors.controls >= U_MIN - 1e-12) and np.all(anchors.controls <= U_MAX + 1e-12)
+    assert np.abs(anchors.states[..., StateIndex.STEER]).max() <= reference.vehicle.max_steering_angle
+    assert np.abs(anchors.states[..., StateIndex.YAW_RATE]).max() < 0.95  # nuPlan's comfort bound
+    assert anchors.states[..., StateIndex.SPEED].min() >= 0.0
+    xy = anchors.states[:, 1:, :2]
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1).mean(axis=-1)
+    assert np.all(dist[~np.eye(n, dtype=bool)] > 0.5)
+    # Lane keeping and lane changing are both represented.
+    lanes = {label.split()[0] for label in anchors.labels}
+    assert len(lanes) == 2
+    # The first anchor is the best-ranked candidate.
+    assert anchors.indices[0] == int(np.argmax(anchors.candidate_scores))
+
+
+def test_farthest_point_sampling_greedy_maxmin():
+    rng = np.random.default_rng(0)
+    xy = rng.normal(size=(30, 10, 2)) * 5
+    chosen = farthest_point_sampling(xy, first=4, num=6)
+    assert chosen[0] == 4 and len(set(chosen.tolist())) == 6
+    dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1).mean(axis=-1)
+    for i in range(1, 6):
+        prev = chosen[:i]
+        nearest = dist[:, prev].min(axis=1)
+        assert nearest[chosen[i]] == pytest.approx(nearest.max())
