@@ -66,9 +66,12 @@ def step(
     lags: bool = False,
     allow_reverse: bool = False,
 ) -> np.ndarray:
-    """Propagate states (..., 7) by one step under controls (..., 2)."""
-    accel, steer_rate = _effective_commands(state[..., StateIndex.ACCEL][..., None], control[..., None, :], params, dt, lags)
-    return _integrate_sequential(state, accel, steer_rate, params, dt, allow_reverse)[..., 1, :]
+    """Propagate states (..., 7) by one step under controls (..., 2); batch axes broadcast."""
+    control = np.asarray(control, dtype=float)
+    batch = np.broadcast_shapes(state.shape[:-1], control.shape[:-1])
+    state = np.broadcast_to(state, batch + (STATE_DIM,))
+    control = np.broadcast_to(control, batch + (2,))
+    return _integrate_sequential(state, control[..., None, :], params, dt, lags, allow_reverse)[..., 1, :]
 
 
 def rollout(
@@ -102,13 +105,15 @@ def rollout(
         [np.zeros(batch + (1,)), np.cumsum(yaw_rate[..., :-1], axis=-1) * dt], axis=-1
     )
     zeros = np.zeros(batch + (1,))
-    x = state0[..., 0:1] + np.concatenate([zeros, np.cumsum(v_all[..., :-1] * np.cos(heading[..., :-1]), axis=-1) * dt], axis=-1)
-    y = state0[..., 1:2] + np.concatenate([zeros, np.cumsum(v_all[..., :-1] * np.sin(heading[..., :-1]), axis=-1) * dt], axis=-1)
+    vx = v_all[..., :-1] * np.cos(heading[..., :-1])
+    vy = v_all[..., :-1] * np.sin(heading[..., :-1])
+    x = state0[..., 0:1] + np.concatenate([zeros, np.cumsum(vx, axis=-1) * dt], axis=-1)
+    y = state0[..., 1:2] + np.concatenate([zeros, np.cumsum(vy, axis=-1) * dt], axis=-1)
     a_all = np.concatenate([state0[..., 4:5], accel], axis=-1)
     out = np.stack([x, y, wrap_angle(heading), v_all, a_all, d_all, yaw_rate], axis=-1)
     out[..., 0, StateIndex.YAW_RATE] = state0[..., StateIndex.YAW_RATE]  # the given state, not recomputed
     if bad.any():
-        out[bad] = _integrate_sequential(state0[bad], accel[bad], steer_rate[bad], params, dt, allow_reverse)
+        out[bad] = _integrate_sequential(state0[bad], controls[bad], params, dt, lags, allow_reverse)
     return out
 
 
@@ -126,27 +131,35 @@ def _effective_commands(
     # a'_t = (1 - alpha) a'_{t-1} + alpha a_cmd_t, with a'_{-1} = accel0: an IIR filter along time.
     a0 = np.broadcast_to(accel0, np.broadcast_shapes(a_cmd.shape[:-1] + (1,), accel0.shape))
     zi = (1.0 - alpha) * a0
-    accel, _ = lfilter([alpha], [1.0, -(1.0 - alpha)], np.broadcast_to(a_cmd, a0.shape[:-1] + a_cmd.shape[-1:]), axis=-1, zi=zi)
+    a_cmd = np.broadcast_to(a_cmd, a0.shape[:-1] + a_cmd.shape[-1:])
+    accel, _ = lfilter([alpha], [1.0, -(1.0 - alpha)], a_cmd, axis=-1, zi=zi)
     beta = dt / (dt + params.steering_time_constant)
     return accel, beta * rate_cmd
 
 
 def _integrate_sequential(
-    state0: np.ndarray, accel: np.ndarray, steer_rate: np.ndarray, params: VehicleParams, dt: float, allow_reverse: bool
+    state0: np.ndarray, controls: np.ndarray, params: VehicleParams, dt: float, lags: bool, allow_reverse: bool
 ) -> np.ndarray:
-    """Step-by-step Euler integration with speed / steering saturation: (..., T+1, 7)."""
-    n_steps = accel.shape[-1]
+    """Step-by-step Euler integration with speed / steering saturation: (..., T+1, 7).
+
+    The acceleration lag restarts every step from the stored (applied) acceleration, so a speed
+    held at 0 also resets the filter state - which a filter run over the whole sequence would not.
+    """
+    n_steps = controls.shape[-2]
+    alpha = dt / (dt + params.accel_time_constant) if lags else 1.0
+    beta = dt / (dt + params.steering_time_constant) if lags else 1.0
     out = np.empty(state0.shape[:-1] + (n_steps + 1, STATE_DIM))
     out[..., 0, :] = state0
-    s = state0.copy()
+    s = np.array(state0, dtype=float)
     for t in range(n_steps):
-        x, y, h, v, _, d, _ = (s[..., i] for i in range(STATE_DIM))
-        a = accel[..., t]
+        x, y, h, v, a_prev, d, _ = (s[..., i] for i in range(STATE_DIM))
+        a = a_prev + alpha * (controls[..., t, ACCEL_CMD] - a_prev)
         v_next = v + a * dt
         if not allow_reverse:
             v_next = np.maximum(v_next, 0.0)
             a = (v_next - v) / dt
-        d_next = np.clip(d + steer_rate[..., t] * dt, -params.max_steering_angle, params.max_steering_angle)
+        d_next = np.clip(d + beta * controls[..., t, STEER_RATE_CMD] * dt, -params.max_steering_angle,
+                         params.max_steering_angle)
         nxt = np.empty_like(s)
         nxt[..., 0] = x + v * np.cos(h) * dt
         nxt[..., 1] = y + v * np.sin(h) * dt
