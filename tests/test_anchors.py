@@ -44,12 +44,13 @@ def test_speed_profile_eq1():
 
 def test_bezier_join_endpoints_and_tangents():
     start, end = np.array([0.0, 0.0, 0.0]), np.array([20.0, 3.5, 0.0])
-    curve = bezier_join(start, end, num=101)
-    np.testing.assert_allclose(curve[0], start[:2])
-    np.testing.assert_allclose(curve[-1], end[:2])
-    d0, d1 = curve[1] - curve[0], curve[-1] - curve[-2]
-    assert abs(np.arctan2(d0[1], d0[0])) < 1e-6 and abs(np.arctan2(d1[1], d1[0])) < 1e-6
-    assert np.all(np.diff(curve[:, 0]) > 0)
+    for num, tol in ((101, 1e-2), (1001, 1e-3)):  # secant directions converge to the end headings
+        curve = bezier_join(start, end, num=num)
+        np.testing.assert_allclose(curve[0], start[:2])
+        np.testing.assert_allclose(curve[-1], end[:2])
+        d0, d1 = curve[1] - curve[0], curve[-1] - curve[-2]
+        assert abs(np.arctan2(d0[1], d0[0])) < tol and abs(np.arctan2(d1[1], d1[0])) < tol
+        assert np.all(np.diff(curve[:, 0]) > 0)
 
 
 def test_candidate_paths_cover_lanes_and_merges(reference):

@@ -32,8 +32,9 @@ class SE2:
     yaw: np.ndarray | float
 
     def apply(self, xy: np.ndarray) -> np.ndarray:
-        """Transform points ``xy`` (..., 2) from ``src`` into ``dst``; batch axes broadcast."""
+        """Transform points ``xy`` (..., 2) from ``src`` into ``dst``; the fields broadcast against ``xy[..., 0]``."""
         c, s = np.cos(self.yaw), np.sin(self.yaw)
+        xy = np.asarray(xy, dtype=float)
         px, py = xy[..., 0], xy[..., 1]
         return np.stack([c * px - s * py + self.x, s * px + c * py + self.y], axis=-1)
 
@@ -44,7 +45,8 @@ class SE2:
     def inverse(self) -> SE2:
         """``src_from_dst``."""
         c, s = np.cos(self.yaw), np.sin(self.yaw)
-        return SE2(-(c * self.x + s * self.y), s * self.x - c * self.y, -np.asarray(self.yaw))
+        # Negating a yaw of exactly -pi gives +pi, outside [-pi, pi): wrap like every other angle.
+        return SE2(-(c * self.x + s * self.y), s * self.x - c * self.y, wrap_angle(-np.asarray(self.yaw)))
 
     def compose(self, other: SE2) -> SE2:
         """``self @ other``: for ``a_from_b.compose(b_from_c)`` returns ``a_from_c``."""
@@ -59,6 +61,7 @@ def box_corners(
 
     center_xy (..., 2) [m]; heading, length, width (...) broadcast against it.
     """
+    center_xy = np.asarray(center_xy, dtype=float)
     c, s = np.cos(heading), np.sin(heading)
     hl, hw = 0.5 * np.asarray(length), 0.5 * np.asarray(width)
     fwd = np.stack([c * hl, s * hl], axis=-1)
@@ -109,10 +112,14 @@ def box_overlap_depth(
 def segment_intersects_box(
     p0: np.ndarray, p1: np.ndarray, center: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray
 ) -> np.ndarray:
-    """Whether segments p0-p1 (..., 2) touch oriented boxes (slab test in the box frame)."""
+    """Whether segments p0-p1 (..., 2) touch oriented boxes (slab test in the box frame; touching counts).
+
+    ``center`` (..., 2) [m]; ``heading`` [rad], ``length`` and ``width`` [m] (...) broadcast against it.
+    A degenerate segment (p0 == p1) is a point-in-box test.
+    """
     c, s = np.cos(heading), np.sin(heading)
-    rel0 = np.asarray(p0) - center
-    rel1 = np.asarray(p1) - center
+    rel0 = np.asarray(p0, dtype=float) - center
+    rel1 = np.asarray(p1, dtype=float) - center
     q0 = np.stack([rel0[..., 0] * c + rel0[..., 1] * s, -rel0[..., 0] * s + rel0[..., 1] * c], axis=-1)
     q1 = np.stack([rel1[..., 0] * c + rel1[..., 1] * s, -rel1[..., 0] * s + rel1[..., 1] * c], axis=-1)
     half = np.stack(np.broadcast_arrays(0.5 * np.asarray(length), 0.5 * np.asarray(width)), axis=-1)
@@ -133,7 +140,8 @@ def segment_intersects_box(
 
 
 def points_in_polygon(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Even-odd point-in-polygon test: points (..., 2), polygon (V, 2) (open or closed ring)."""
+    """Even-odd point-in-polygon test: points (..., 2), polygon (V, 2) (open or closed ring) -> (...) bool."""
+    points, polygon = np.asarray(points, dtype=float), np.asarray(polygon, dtype=float)
     px, py = points[..., 0][..., None], points[..., 1][..., None]
     x0, y0 = polygon[:, 0], polygon[:, 1]
     x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
@@ -155,33 +163,45 @@ def polyline_heading(xy: np.ndarray) -> np.ndarray:
     return np.arctan2(d[:, 1], d[:, 0])
 
 
-def project_to_polyline(points: np.ndarray, xy: np.ndarray, s: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Arc length and signed lateral offset of points (..., 2) on a polyline (P, 2).
+def project_to_polyline(
+    points: np.ndarray, xy: np.ndarray, s: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Arc length and signed lateral offset of points (..., 2) on a polyline (P >= 2, 2).
 
-    Returns ``(s_proj, lateral)`` with shapes (...). The lateral offset is positive to the left of
-    the direction of travel. Beyond the ends the first / last segment is extended as a straight
-    line, so points behind the start get negative arc length (used for un-clipped progress).
+    Returns ``(s_proj, lateral)`` with shapes (...) [m], for the closest point of the polyline.
+    The lateral offset is positive to the left of the direction of travel. Beyond the ends the
+    first / last segment is extended as a straight line, so points behind the start get negative
+    arc length (used for un-clipped progress). ``s`` (P,) is the cumulative arc length if known.
     """
+    points = np.asarray(points, dtype=float)
     if s is None:
         s = polyline_arclength(xy)
     a = xy[:-1]
     seg = xy[1:] - a
-    seg_len = np.maximum(np.hypot(seg[:, 0], seg[:, 1]), 1e-9)
-    u = seg / seg_len[:, None]
+    seg_len = np.hypot(seg[:, 0], seg[:, 1])
+    degenerate = seg_len < 1e-9
+    u = seg / np.where(degenerate, 1.0, seg_len)[:, None]
     rel = points[..., None, :] - a  # (..., P-1, 2)
     along = rel[..., 0] * u[:, 0] + rel[..., 1] * u[:, 1]
     across = -rel[..., 0] * u[:, 1] + rel[..., 1] * u[:, 0]
-    n_seg = len(seg_len)
-    lo = np.full(n_seg, 0.0)
+    lo = np.zeros(len(seg_len))
     hi = seg_len.copy()
-    lo[0] = -np.inf
-    hi[-1] = np.inf
+    proper = np.flatnonzero(~degenerate)
+    if proper.size:
+        lo[proper[0]] = -np.inf
+        hi[proper[-1]] = np.inf
     t = np.clip(along, lo, hi)
     dist2 = (along - t) ** 2 + across**2
-    best = np.argmin(dist2, axis=-1)
-    take = lambda arr: np.take_along_axis(arr, best[..., None], axis=-1)[..., 0]  # noqa: E731
-    s_proj = s[:-1][best] + take(t)
-    lateral = take(across)
+    # A zero-length segment (repeated vertex, e.g. a stopped trajectory) has u = 0, which would put every
+    # point at distance 0 from it; its true distance is that of the vertex, already covered by its
+    # neighbours, so it is skipped unless the whole polyline is one point.
+    if proper.size:
+        dist2 = np.where(degenerate, np.inf, dist2)
+    else:
+        dist2 = rel[..., 0] ** 2 + rel[..., 1] ** 2
+    best = np.argmin(dist2, axis=-1)[..., None]
+    s_proj = s[:-1][best[..., 0]] + np.take_along_axis(t, best, axis=-1)[..., 0]
+    lateral = np.take_along_axis(across, best, axis=-1)[..., 0]
     return s_proj, lateral
 
 

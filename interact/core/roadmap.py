@@ -14,7 +14,9 @@ through rasters built once per map (and cached on the instance):
 
 Cell membership is decided at cell centres with the lane locally linearised around densely
 sampled centreline points, so it is exact up to the curvature error at the raster resolution
-(default 0.2 m, well inside nuPlan's 0.3 m drivable-area tolerance).
+(default 0.2 m, well inside nuPlan's 0.3 m drivable-area tolerance). A lane end that joins a
+successor / predecessor reaches one cell further: on a bend the two lanes' end cuts are normal to
+different chords and would otherwise leave a thin wedge of non-drivable cells between them.
 """
 
 from __future__ import annotations
@@ -203,11 +205,15 @@ class RoadMap:
         xy = xy[keep]
         return xy, polyline_arclength(xy)
 
-    def nearest_lane(self, xy: np.ndarray, heading: float | None = None, candidates: Iterable[str] | None = None) -> tuple[str, float]:
-        """Lane closest to a point (2,), preferring lanes that contain it and match ``heading``.
+    def nearest_lane(
+        self, xy: np.ndarray, heading: float | None = None, candidates: Iterable[str] | None = None
+    ) -> tuple[str, float]:
+        """Lane closest to a point (2,) [m], preferring lanes that contain it and match ``heading`` [rad].
 
-        Returns ``(lane_id, distance)`` where distance [m] is to the lane polygon (0 inside).
+        Returns ``(lane_id, distance)`` where distance [m] is to the lane polygon (0 inside). Raises
+        ``KeyError`` when no lane (of ``candidates``) is in the map.
         """
+        xy = np.asarray(xy, dtype=float)
         ids = list(self.lanes) if candidates is None else [c for c in candidates if c in self.lanes]
         best, best_key, best_dist = None, None, np.inf
         for lane_id in ids:
@@ -318,11 +324,14 @@ def _build_raster(road: RoadMap) -> MapRaster:
 
 
 def _lane_cells(lane: Lane, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
-    """Unique raster cells whose centre lies in the lane polygon."""
+    """Unique raster cells whose centre lies in the lane polygon (joined ends one cell longer)."""
     res = grid.resolution
+    start = -res if lane.predecessors else 0.0
+    stop = lane.length + res if lane.successors else lane.length
     step = 0.5 * res
-    s = np.arange(0.0, lane.length + step, step)
-    s[-1] = min(s[-1], lane.length)
+    # interpolate_polyline extends the end segments straight, which covers the one-cell extensions.
+    s = np.arange(start, stop + step, step)
+    s[-1] = min(s[-1], stop)
     centre, heading = interpolate_polyline(lane.centerline, lane.arclength, s)
     half_w = 0.5 * np.interp(s, lane.arclength, lane.width)
     max_half = float(half_w.max()) + res
@@ -338,6 +347,6 @@ def _lane_cells(lane: Lane, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     # Centre is in the lane if it projects inside the lane's span and within the local half-width,
     # judged from the sample whose tangent it was linearised around (only near-perpendicular ones).
     near = np.abs(np.einsum("sod,sd->so", rel, tangent)) <= 0.75 * res
-    inside = ok & near & (along >= 0.0) & (along <= lane.length) & (np.abs(lateral) <= half_w[:, None])
+    inside = ok & near & (along >= start) & (along <= stop) & (np.abs(lateral) <= half_w[:, None])
     flat = np.unique(rows[inside] * grid.shape[1] + cols[inside])
     return flat // grid.shape[1], flat % grid.shape[1]

@@ -1,8 +1,9 @@
 """The scene file: one versioned JSON document (spec: docs/scene-format.md).
 
-JSON keeps the file readable and diffable, and Python's float repr round-trips every float64
-exactly, so ``Scene.load(Scene.save(s))`` reproduces ``s`` bit for bit. Arrays are nested lists.
-Nothing here unpickles anything; every problem becomes one ``InvalidSceneError``.
+JSON keeps the file readable and free of code execution, and Python's float repr round-trips every
+float64 exactly, so ``Scene.load(Scene.save(s))`` reproduces ``s`` bit for bit. Arrays are nested
+lists. The reader is strict: every field is required, unknown fields are rejected, every value is
+type-checked, and every problem becomes one ``InvalidSceneError`` naming the field.
 """
 
 from __future__ import annotations
@@ -24,36 +25,30 @@ VERSION = 1
 _TYPE_CODES = {name: t for t, name in AGENT_TYPE_NAMES.items()}
 _LANE_KINDS = {k.name.lower(): k for k in LaneKind}
 
+_TOP_KEYS = ("format", "version", "timestep", "metadata", "vehicle", "ego", "map", "agents", "route")
+_VEHICLE_KEYS = tuple(VehicleParams.__dataclass_fields__)
+_EGO_KEYS = tuple(EgoState.__dataclass_fields__)
+_MAP_KEYS = ("resolution", "metadata", "lanes", "areas", "crosswalks")
+_LANE_KEYS = (
+    "id", "kind", "centerline", "width", "speed_limit", "left", "right", "opposite", "successors", "predecessors"
+)
+_HISTORY_KEYS = ("x", "y", "heading", "vx", "vy")
+_AGENT_KEYS = ("ids", "types", "history_steps", "length", "width", *_HISTORY_KEYS, "valid")
+_ROUTE_KEYS = ("lane_ids", "goal_xy")
+
 
 def scene_to_dict(scene: Scene) -> dict[str, Any]:
-    """The JSON document of a scene (see docs/scene-format.md)."""
+    """The JSON document of a scene (see docs/scene-format.md); plain Python types only."""
     m, a, e, v = scene.map, scene.agents, scene.ego, scene.vehicle
     return {
         "format": FORMAT,
         "version": VERSION,
         "timestep": int(scene.timestep),
         "metadata": scene.metadata,
-        "vehicle": {
-            "width": v.width,
-            "front_length": v.front_length,
-            "rear_length": v.rear_length,
-            "wheel_base": v.wheel_base,
-            "cog_position_from_rear_axle": v.cog_position_from_rear_axle,
-            "max_steering_angle": v.max_steering_angle,
-            "accel_time_constant": v.accel_time_constant,
-            "steering_time_constant": v.steering_time_constant,
-        },
-        "ego": {
-            "x": e.x,
-            "y": e.y,
-            "heading": e.heading,
-            "speed": e.speed,
-            "acceleration": e.acceleration,
-            "steering_angle": e.steering_angle,
-            "yaw_rate": e.yaw_rate,
-        },
+        "vehicle": {k: float(getattr(v, k)) for k in _VEHICLE_KEYS},
+        "ego": {k: float(getattr(e, k)) for k in _EGO_KEYS},
         "map": {
-            "resolution": m.resolution,
+            "resolution": float(m.resolution),
             "metadata": m.metadata,
             "lanes": [
                 {
@@ -76,13 +71,10 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
         "agents": {
             "ids": list(a.ids),
             "types": [AGENT_TYPE_NAMES[AgentType(int(t))] for t in a.types],
+            "history_steps": int(a.history_len),
             "length": np.asarray(a.length, float).tolist(),
             "width": np.asarray(a.width, float).tolist(),
-            "x": np.asarray(a.x, float).tolist(),
-            "y": np.asarray(a.y, float).tolist(),
-            "heading": np.asarray(a.heading, float).tolist(),
-            "vx": np.asarray(a.vx, float).tolist(),
-            "vy": np.asarray(a.vy, float).tolist(),
+            **{k: np.asarray(getattr(a, k), float).tolist() for k in _HISTORY_KEYS},
             "valid": np.asarray(a.valid, bool).tolist(),
         },
         "route": {
@@ -92,121 +84,223 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     }
 
 
-def _get(doc: Any, key: str, field: str) -> Any:
+# ---------------------------------------------------------------------------------------------- reader
+def _join(field: str, key: str) -> str:
+    return f"{field}.{key}" if field else key
+
+
+def _object(doc: Any, field: str, keys: tuple[str, ...]) -> dict[str, Any]:
+    """``doc`` as a JSON object with exactly ``keys`` (all required, nothing else)."""
     if not isinstance(doc, dict):
-        raise InvalidSceneError(field.rsplit(".", 1)[0] if "." in field else field, type(doc).__name__, "must be an object")
-    if key not in doc:
-        raise InvalidSceneError(field, None, "missing")
-    return doc[key]
+        raise InvalidSceneError(field or "document", type(doc).__name__, "must be a JSON object")
+    for key in keys:
+        if key not in doc:
+            raise InvalidSceneError(_join(field, key), None, "missing")
+    extra = [k for k in doc if k not in keys]
+    if extra:
+        raise InvalidSceneError(_join(field, str(extra[0])), doc[extra[0]], f"unknown field in version {VERSION}")
+    return doc
 
 
-def _array(value: Any, field: str, dtype: type = float) -> np.ndarray:
+def _number(value: Any, field: str) -> float:
+    # bool is an int subclass in Python; true/false is never a number in this format.
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InvalidSceneError(field, value, "must be a number")
     try:
-        arr = np.asarray(value, dtype=dtype)
-    except (TypeError, ValueError) as exc:
-        raise InvalidSceneError(field, value, f"not a rectangular {dtype.__name__} array ({exc})") from None
-    if dtype is bool and not all(isinstance(b, bool) for b in np.asarray(value, dtype=object).ravel()):
-        raise InvalidSceneError(field, value, "must hold only true/false")
-    return arr
+        return float(value)
+    except OverflowError:
+        raise InvalidSceneError(field, value, "out of float64 range") from None
 
 
-def scene_from_dict(doc: Any) -> Scene:
-    """Build (and validate) a scene from its JSON document."""
-    fmt = _get(doc, "format", "format")
-    if fmt != FORMAT:
-        raise InvalidSceneError("format", fmt, f"not an {FORMAT} file")
-    version = _get(doc, "version", "version")
-    if version != VERSION:
-        raise InvalidSceneError("version", version, f"unsupported scene format version (this build reads {VERSION})")
+def _integer(value: Any, field: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InvalidSceneError(field, value, "must be an integer")
+    return value
 
-    vdoc = _get(doc, "vehicle", "vehicle")
-    vehicle = VehicleParams(**{k: float(_get(vdoc, k, f"vehicle.{k}")) for k in VehicleParams.__dataclass_fields__})
-    edoc = _get(doc, "ego", "ego")
-    ego = EgoState(**{k: float(_get(edoc, k, f"ego.{k}")) for k in EgoState.__dataclass_fields__})
 
-    mdoc = _get(doc, "map", "map")
-    lanes: dict[str, Lane] = {}
-    for i, ldoc in enumerate(_get(mdoc, "lanes", "map.lanes")):
-        f = f"map.lanes[{i}]"
-        lane_id = str(_get(ldoc, "id", f"{f}.id"))
-        kind = _get(ldoc, "kind", f"{f}.kind")
-        if kind not in _LANE_KINDS:
-            raise InvalidSceneError(f"{f}.kind", kind, f"unknown lane kind (known: {sorted(_LANE_KINDS)})")
-        if lane_id in lanes:
-            raise InvalidSceneError(f"{f}.id", lane_id, "duplicate lane id")
-        lanes[lane_id] = Lane(
-            id=lane_id,
-            centerline=_array(_get(ldoc, "centerline", f"{f}.centerline"), f"{f}.centerline"),
-            width=_array(_get(ldoc, "width", f"{f}.width"), f"{f}.width"),
-            speed_limit=float(_get(ldoc, "speed_limit", f"{f}.speed_limit")),
-            kind=_LANE_KINDS[kind],
-            left=_get(ldoc, "left", f"{f}.left"),
-            right=_get(ldoc, "right", f"{f}.right"),
-            opposite=_get(ldoc, "opposite", f"{f}.opposite"),
-            successors=tuple(_get(ldoc, "successors", f"{f}.successors")),
-            predecessors=tuple(_get(ldoc, "predecessors", f"{f}.predecessors")),
-        )
-    road = RoadMap(
-        lanes=lanes,
-        areas=tuple(_array(p, f"map.areas[{i}]") for i, p in enumerate(_get(mdoc, "areas", "map.areas"))),
-        crosswalks=tuple(
-            _array(p, f"map.crosswalks[{i}]") for i, p in enumerate(_get(mdoc, "crosswalks", "map.crosswalks"))
-        ),
-        resolution=float(_get(mdoc, "resolution", "map.resolution")),
-        metadata=dict(_get(mdoc, "metadata", "map.metadata")),
+def _string(value: Any, field: str, nullable: bool = False) -> str | None:
+    if value is None and nullable:
+        return None
+    if not isinstance(value, str):
+        raise InvalidSceneError(field, value, "must be a string or null" if nullable else "must be a string")
+    return value
+
+
+def _list(value: Any, field: str) -> list:
+    if not isinstance(value, list):
+        raise InvalidSceneError(field, value, "must be a JSON array")
+    return value
+
+
+def _strings(value: Any, field: str) -> tuple[str, ...]:
+    return tuple(_string(v, f"{field}[{i}]") for i, v in enumerate(_list(value, field)))
+
+
+def _array(value: Any, field: str) -> np.ndarray:
+    """A float64 array from nested lists of numbers (rectangular; shape checked by validation)."""
+    obj = np.array(value, dtype=object)
+    # A ragged list becomes an object array holding lists, so the element check catches it too.
+    if not all(type(v) in (int, float) for v in obj.flat):
+        raise InvalidSceneError(field, value, "must be a rectangular array of numbers")
+    try:
+        return obj.astype(float)
+    except OverflowError:
+        raise InvalidSceneError(field, value, "out of float64 range") from None
+
+
+def _bool_array(value: Any, field: str) -> np.ndarray:
+    obj = np.array(value, dtype=object)
+    if not all(type(v) is bool for v in obj.flat):
+        raise InvalidSceneError(field, value, "must be a rectangular array of true/false")
+    return obj.astype(bool)
+
+
+def _metadata(value: Any, field: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise InvalidSceneError(field, value, "must be a JSON object")
+    return dict(value)
+
+
+def _lane(ldoc: Any, index: int) -> Lane:
+    f = f"map.lanes[{index}]"
+    if isinstance(ldoc, dict) and isinstance(ldoc.get("id"), str):
+        f = f"map.lanes[{ldoc['id']!r}]"  # named by id where it has one, as validation does
+    ldoc = _object(ldoc, f, _LANE_KEYS)
+    lane_id = _string(ldoc["id"], f"map.lanes[{index}].id")
+    kind = ldoc["kind"]
+    if not isinstance(kind, str) or kind not in _LANE_KINDS:
+        raise InvalidSceneError(f"{f}.kind", kind, f"unknown lane kind (known: {sorted(_LANE_KINDS)})")
+    return Lane(
+        id=lane_id,
+        centerline=_array(ldoc["centerline"], f"{f}.centerline"),
+        width=_array(ldoc["width"], f"{f}.width"),
+        speed_limit=_number(ldoc["speed_limit"], f"{f}.speed_limit"),
+        kind=_LANE_KINDS[kind],
+        left=_string(ldoc["left"], f"{f}.left", nullable=True),
+        right=_string(ldoc["right"], f"{f}.right", nullable=True),
+        opposite=_string(ldoc["opposite"], f"{f}.opposite", nullable=True),
+        successors=_strings(ldoc["successors"], f"{f}.successors"),
+        predecessors=_strings(ldoc["predecessors"], f"{f}.predecessors"),
     )
 
-    adoc = _get(doc, "agents", "agents")
-    type_names = _get(adoc, "types", "agents.types")
+
+def _road_map(mdoc: Any) -> RoadMap:
+    mdoc = _object(mdoc, "map", _MAP_KEYS)
+    lanes: dict[str, Lane] = {}
+    for i, ldoc in enumerate(_list(mdoc["lanes"], "map.lanes")):
+        lane = _lane(ldoc, i)
+        if lane.id in lanes:
+            raise InvalidSceneError(f"map.lanes[{i}].id", lane.id, "duplicate lane id")
+        lanes[lane.id] = lane
+    polygons = {
+        key: tuple(_array(p, f"map.{key}[{i}]") for i, p in enumerate(_list(mdoc[key], f"map.{key}")))
+        for key in ("areas", "crosswalks")
+    }
+    return RoadMap(
+        lanes=lanes,
+        resolution=_number(mdoc["resolution"], "map.resolution"),
+        metadata=_metadata(mdoc["metadata"], "map.metadata"),
+        **polygons,
+    )
+
+
+def _agents(adoc: Any) -> Agents:
+    adoc = _object(adoc, "agents", _AGENT_KEYS)
+    ids = _strings(adoc["ids"], "agents.ids")
     codes = []
-    for i, name in enumerate(type_names):
-        if name not in _TYPE_CODES:
+    for i, name in enumerate(_list(adoc["types"], "agents.types")):
+        if not isinstance(name, str) or name not in _TYPE_CODES:
             raise InvalidSceneError(f"agents.types[{i}]", name, f"unknown agent type (known: {sorted(_TYPE_CODES)})")
         codes.append(int(_TYPE_CODES[name]))
-    ids = tuple(str(i) for i in _get(adoc, "ids", "agents.ids"))
-    hist = {k: _array(_get(adoc, k, f"agents.{k}"), f"agents.{k}") for k in ("x", "y", "heading", "vx", "vy")}
-    valid = _array(_get(adoc, "valid", "agents.valid"), "agents.valid", bool)
-    if len(ids) == 0:  # empty lists carry no history length; keep the documented (0, H) shape
-        hist = {k: v.reshape(0, max(v.shape[-1] if v.ndim == 2 else 1, 1)) for k, v in hist.items()}
-        valid = valid.reshape(hist["x"].shape)
-    agents = Agents(
+    steps = _integer(adoc["history_steps"], "agents.history_steps")
+    if steps < 1:
+        raise InvalidSceneError("agents.history_steps", steps, "must be at least 1 (the current step)")
+    hist = {k: _array(adoc[k], f"agents.{k}") for k in _HISTORY_KEYS}
+    hist["valid"] = _bool_array(adoc["valid"], "agents.valid")
+    # An empty list carries no second axis; the documented shape of no agents is (0, history_steps).
+    hist = {k: v.reshape(0, steps) if v.size == 0 and len(ids) == 0 else v for k, v in hist.items()}
+    if hist["x"].ndim != 2 or hist["x"].shape[1] != steps:
+        raise InvalidSceneError("agents.x", hist["x"].shape, f"must have shape ({len(ids)}, history_steps = {steps})")
+    return Agents(
         ids=ids,
         types=np.asarray(codes, dtype=np.int8),
-        length=_array(_get(adoc, "length", "agents.length"), "agents.length"),
-        width=_array(_get(adoc, "width", "agents.width"), "agents.width"),
-        valid=valid,
+        length=_array(adoc["length"], "agents.length"),
+        width=_array(adoc["width"], "agents.width"),
         **hist,
     )
 
-    rdoc = _get(doc, "route", "route")
-    goal = _get(rdoc, "goal_xy", "route.goal_xy")
-    route = Route(
-        lane_ids=tuple(str(i) for i in _get(rdoc, "lane_ids", "route.lane_ids")),
-        goal_xy=None if goal is None else _array(goal, "route.goal_xy"),
-    )
+
+def scene_from_dict(doc: Any) -> Scene:
+    """Build and validate a scene from its JSON document; any problem raises ``InvalidSceneError``."""
+    try:
+        return _scene_from_dict(doc)
+    except InvalidSceneError:
+        raise
+    except (TypeError, ValueError, KeyError, OverflowError) as exc:
+        # Every known problem is named by the checks; this only keeps the one-error-type promise.
+        raise InvalidSceneError("document", type(doc).__name__, f"malformed ({type(exc).__name__}: {exc})") from None
+
+
+def _scene_from_dict(doc: Any) -> Scene:
+    if not isinstance(doc, dict):
+        raise InvalidSceneError("document", type(doc).__name__, "must be a JSON object")
+    # Format and version first: a document of another version may have other fields.
+    if "format" not in doc:
+        raise InvalidSceneError("format", None, f"missing (expected {FORMAT!r})")
+    if doc["format"] != FORMAT:
+        raise InvalidSceneError("format", doc["format"], f"not an {FORMAT} document")
+    if "version" not in doc:
+        raise InvalidSceneError("version", None, "missing")
+    if type(doc["version"]) is not int or doc["version"] != VERSION:
+        raise InvalidSceneError(
+            "version", doc["version"], f"unsupported {FORMAT} version (this build reads version {VERSION} only)"
+        )
+    doc = _object(doc, "", _TOP_KEYS)
+    vdoc = _object(doc["vehicle"], "vehicle", _VEHICLE_KEYS)
+    edoc = _object(doc["ego"], "ego", _EGO_KEYS)
+    rdoc = _object(doc["route"], "route", _ROUTE_KEYS)
+    goal = rdoc["goal_xy"]
     scene = Scene(
-        map=road,
-        ego=ego,
-        agents=agents,
-        route=route,
-        vehicle=vehicle,
-        timestep=int(_get(doc, "timestep", "timestep")),
-        metadata=dict(_get(doc, "metadata", "metadata")),
+        map=_road_map(doc["map"]),
+        ego=EgoState(**{k: _number(edoc[k], f"ego.{k}") for k in _EGO_KEYS}),
+        agents=_agents(doc["agents"]),
+        route=Route(
+            lane_ids=_strings(rdoc["lane_ids"], "route.lane_ids"),
+            goal_xy=None if goal is None else _array(goal, "route.goal_xy"),
+        ),
+        vehicle=VehicleParams(**{k: _number(vdoc[k], f"vehicle.{k}") for k in _VEHICLE_KEYS}),
+        timestep=_integer(doc["timestep"], "timestep"),
+        metadata=_metadata(doc["metadata"], "metadata"),
     )
     return scene.validate()
 
 
+# ---------------------------------------------------------------------------------------------- files
+def _check_json(value: Any, field: str) -> None:
+    try:
+        json.dumps(value, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise InvalidSceneError(field, value, f"must hold only JSON values ({exc})") from None
+
+
 def save_scene(scene: Scene, path: str | os.PathLike) -> Path:
-    """Validate and write ``scene`` atomically to ``path`` (JSON)."""
+    """Validate and write ``scene`` atomically to ``path`` (JSON). Returns the path written."""
     scene.validate()
+    _check_json(scene.metadata, "metadata")
+    _check_json(scene.map.metadata, "map.metadata")
     path = Path(path)
-    doc = scene_to_dict(scene)
-    text = json.dumps(doc, allow_nan=False, separators=(",", ":"))
+    text = json.dumps(scene_to_dict(scene), allow_nan=False, separators=(",", ":"))
     path.parent.mkdir(parents=True, exist_ok=True)
+    # Write next to the target and rename, so readers never see a half-written file.
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(text)
-    os.replace(tmp, path)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; a scene file is meant to be shared
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return path
 
 
@@ -214,20 +308,16 @@ def load_scene(path: str | os.PathLike) -> Scene:
     """Read, parse and validate a scene file; any problem raises ``InvalidSceneError``."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise InvalidSceneError("file", str(path), "does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:
-        raise InvalidSceneError("file", str(path), f"cannot be read ({exc})") from None
+        raise InvalidSceneError("file", str(path), f"cannot be read as UTF-8 text ({exc})") from None
     try:
         doc = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise InvalidSceneError(
-            "file", str(path), f"is not valid JSON (corrupt or truncated?): {exc.msg} at line {exc.lineno} column {exc.colno}"
-        ) from None
-    try:
-        return scene_from_dict(doc)
-    except InvalidSceneError:
-        raise
-    except (TypeError, ValueError, KeyError, AttributeError) as exc:
-        raise InvalidSceneError("file", str(path), f"malformed scene document ({type(exc).__name__}: {exc})") from None
+        reason = f"is not valid JSON (corrupt or truncated?): {exc.msg} at line {exc.lineno} column {exc.colno}"
+        raise InvalidSceneError("file", str(path), reason) from None
+    except RecursionError:
+        raise InvalidSceneError("file", str(path), "is not a scene document (JSON nested too deeply)") from None
+    return scene_from_dict(doc)
