@@ -8,7 +8,7 @@ import pytest
 from interact.core.dynamics import StateIndex
 from interact.core.errors import InvalidSceneError
 from interact.core.geometry import SE2, wrap_angle
-from interact.core.roadmap import Lane, RoadMap
+from interact.core.roadmap import RoadMap
 from interact.core.types import Agents, EgoState, Route, Scene
 from interact.planning.anchors import AnchorConfig
 from interact.planning.cem import CEMConfig
@@ -52,16 +52,19 @@ def test_same_seed_same_plan_other_seed_differs(reference):
     a = InteractPlanner(FAST).plan(reference)
     b = InteractPlanner(FAST).plan(reference)
     np.testing.assert_array_equal(a.trajectory.poses, b.trajectory.poses)
-    c = InteractPlanner(replace(FAST, seed=1)).plan(reference)
-    assert not np.array_equal(a.refined, c.refined)
+    np.testing.assert_array_equal(a.refined, b.refined)
+    # Without the trust region every slower anchor can gain progress, so the seed shows in the refined plans.
+    free = replace(FAST, cem=CEMConfig(iterations=4, trust_region_weight=0.0))
+    c = InteractPlanner(free).plan(reference)
+    d = InteractPlanner(replace(free, seed=1)).plan(reference)
+    assert not np.array_equal(c.refined, d.refined)
+    assert np.any(c.scores["total"] > c.scores["anchor_total"] + 1e-6)
 
 
 def transform_scene(scene: Scene, tf: SE2) -> Scene:
     """The whole scene moved by ``tf`` (new_world_from_world)."""
     lanes = {
-        k: Lane(l.id, tf.apply(l.centerline), l.width, l.speed_limit, l.kind, l.left, l.right, l.opposite,
-                l.successors, l.predecessors)
-        for k, l in scene.map.lanes.items()
+        k: replace(lane, centerline=tf.apply(lane.centerline)) for k, lane in scene.map.lanes.items()
     }
     a = scene.agents
     xy = tf.apply(np.stack([a.x, a.y], axis=-1))
@@ -87,7 +90,11 @@ def test_equivariant_to_rotating_and_translating_the_scene():
     np.testing.assert_allclose(moved.trajectory.poses[:, :2], expect_xy, atol=0.05)
     np.testing.assert_allclose(wrap_angle(moved.trajectory.poses[:, 2] - base.trajectory.poses[:, 2] - 0.7), 0.0,
                                atol=1e-3)
-    np.testing.assert_allclose(moved.scores["total"], base.scores["total"], atol=1e-3)
+    sel = base.selected
+    assert moved.scores["total"][sel] == pytest.approx(base.scores["total"][sel], abs=1e-3)
+    # The map rasters (0.2 m, axis-aligned) are not exactly rotation-invariant, so CEM samples near a
+    # road edge can rank differently; other anchors' refined scores agree only approximately.
+    np.testing.assert_allclose(moved.scores["total"], base.scores["total"], atol=0.05)
 
 
 @pytest.mark.parametrize(

@@ -88,7 +88,9 @@ def bezier_join(start: np.ndarray, end: np.ndarray, num: int = 32) -> np.ndarray
     return (1 - u) ** 3 * p0 + 3 * (1 - u) ** 2 * u * p1 + 3 * (1 - u) * u**2 * p2 + u**3 * p3
 
 
-def speed_profile(v0: float, targets: np.ndarray, steps: int, accel: float, decel: float, dt: float = DT) -> tuple[np.ndarray, np.ndarray]:
+def speed_profile(
+    v0: float, targets: np.ndarray, steps: int, accel: float, decel: float, dt: float = DT
+) -> tuple[np.ndarray, np.ndarray]:
     """Eq. 1-2 for several targets at once: speeds and arc lengths (K, steps+1), s_0 = 0."""
     v = np.empty((len(targets), steps + 1))
     v[:, 0] = v0
@@ -137,7 +139,7 @@ def generate_anchors(
     u_min: np.ndarray,
     u_max: np.ndarray,
     vehicle: VehicleParams,
-    lqr: LQRConfig = LQRConfig(),
+    lqr: LQRConfig | None = None,
 ) -> AnchorSet:
     """Candidates from paths x speed profiles, tracked, scored by ``score_fn`` (states (1, C, T+1, 7)
     -> (1, C)), and reduced to ``config.num_anchors`` by farthest-point sampling."""
@@ -153,7 +155,7 @@ def generate_anchors(
         path_of += [p] * len(targets)
     references = np.concatenate(refs, axis=0)  # (C, R+1, 3)
     state0 = state_from_ego(ego)
-    controls, _ = track(state0, references, vehicle, lqr, num_steps=config.horizon)
+    controls, _ = track(state0, references, vehicle, lqr or LQRConfig(), num_steps=config.horizon)
     controls = np.clip(controls, u_min, u_max)
     states = rollout(state0, controls, vehicle)
     scores = score_fn(states[None])[0]

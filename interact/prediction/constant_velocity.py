@@ -18,7 +18,9 @@ class ConstantVelocityPredictor:
 
     name = "cv"
 
-    def predict(self, scene: Scene, anchors: np.ndarray, horizon: int, rng: np.random.Generator | None = None) -> Prediction:
+    def predict(
+        self, scene: Scene, anchors: np.ndarray, horizon: int, rng: np.random.Generator | None = None
+    ) -> Prediction:
         a = scene.agents
         num_anchors = anchors.shape[0]
         x0, y0, h0 = a.x[:, -1], a.y[:, -1], a.heading[:, -1]
@@ -29,7 +31,9 @@ class ConstantVelocityPredictor:
         direction = np.where(backwards & (speed > 0), wrap_angle(h0 + np.pi), h0)
         t = np.arange(horizon + 1) * DT
         dist = speed[:, None] * t[None, :]
-        xy = np.stack([x0[:, None] + dist * np.cos(direction)[:, None], y0[:, None] + dist * np.sin(direction)[:, None]], axis=-1)
+        xy = np.stack(
+            [x0[:, None] + dist * np.cos(direction)[:, None], y0[:, None] + dist * np.sin(direction)[:, None]], axis=-1
+        )
         vel = np.stack([speed * np.cos(direction), speed * np.sin(direction)], axis=-1)
         shape = (a.num, horizon + 1)
         valid = np.broadcast_to(a.valid[:, -1:], shape)
