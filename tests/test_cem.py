@@ -17,6 +17,12 @@ def _anchors(n=3, horizon=40):
     return controls, rollout(STATE0, controls, PARAMS)
 
 
+def _refine(controls, states, score, weights, seed, config=None):
+    anchor_score = score(states[:, None])[:, 0]
+    return refine(STATE0, controls, states, anchor_score, score, weights, PARAMS, config or CEMConfig(),
+                  np.random.default_rng(seed))
+
+
 def _speed_score(target):
     """Higher when the final speed is near ``target`` and the path stays at y = 0."""
     def score(states):
@@ -28,7 +34,7 @@ def _speed_score(target):
 def test_never_worse_than_anchor_and_improves():
     controls, states = _anchors()
     score = _speed_score(12.0)
-    res = refine(STATE0, controls, states, score, np.full(3, 0.1), PARAMS, CEMConfig(), np.random.default_rng(0))
+    res = _refine(controls, states, score, np.full(3, 0.1), 0)
     assert np.all(res.objective >= res.anchor_objective)
     assert np.all(np.diff(res.history, axis=0) >= 0)  # best-ever is monotone
     assert np.all(res.objective > res.anchor_objective + 0.05)  # it actually optimises
@@ -42,7 +48,7 @@ def test_anchor_already_optimal_is_kept():
     controls, states = _anchors(n=1)
     def score(x):  # maximal exactly at the anchor
         return -np.abs(x[..., 1:, 3] - states[None, :, 1:, 3][:, :, :]).mean(axis=-1)
-    res = refine(STATE0, controls, states, score, np.array([0.1]), PARAMS, CEMConfig(), np.random.default_rng(0))
+    res = _refine(controls, states, score, np.array([0.1]), 0)
     np.testing.assert_array_equal(res.controls, controls)
     assert res.objective[0] == pytest.approx(0.0)
 
@@ -50,8 +56,8 @@ def test_anchor_already_optimal_is_kept():
 def test_trust_region_keeps_plans_near_the_anchor():
     controls, states = _anchors(n=1)
     score = _speed_score(16.0)
-    far = refine(STATE0, controls, states, score, np.array([0.0]), PARAMS, CEMConfig(), np.random.default_rng(3))
-    near = refine(STATE0, controls, states, score, np.array([2.0]), PARAMS, CEMConfig(), np.random.default_rng(3))
+    far = _refine(controls, states, score, np.array([0.0]), 3)
+    near = _refine(controls, states, score, np.array([2.0]), 3)
     dev = lambda r: trust_region_penalty(r.states[:, None], states)[0, 0]  # noqa: E731
     assert dev(near) < dev(far)
 
@@ -60,8 +66,8 @@ def test_same_seed_same_result_and_batch_independence():
     controls, states = _anchors()
     score = _speed_score(10.0)
     cfg = CEMConfig()
-    a = refine(STATE0, controls, states, score, np.full(3, 0.1), PARAMS, cfg, np.random.default_rng(7))
-    b = refine(STATE0, controls, states, score, np.full(3, 0.1), PARAMS, cfg, np.random.default_rng(7))
+    a = _refine(controls, states, score, np.full(3, 0.1), 7, cfg)
+    b = _refine(controls, states, score, np.full(3, 0.1), 7, cfg)
     np.testing.assert_array_equal(a.controls, b.controls)
 
 

@@ -91,23 +91,27 @@ def bezier_join(start: np.ndarray, end: np.ndarray, num: int = 32) -> np.ndarray
 def speed_profile(
     v0: float, targets: np.ndarray, steps: int, accel: float, decel: float, dt: float = DT
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 1-2 for several targets at once: speeds and arc lengths (K, steps+1), s_0 = 0."""
-    v = np.empty((len(targets), steps + 1))
-    v[:, 0] = v0
-    for t in range(steps):
-        up = np.minimum(v[:, t] + accel * dt, targets)
-        down = np.maximum(v[:, t] - decel * dt, targets)
-        v[:, t + 1] = np.where(v[:, t] < targets, up, down)
+    """Eq. 1-2 for several targets at once: speeds and arc lengths (K, steps+1), s_0 = 0.
+
+    The recursion of Eq. 1 never overshoots its target, so it has the closed form
+    ``v_t = min(v0 + a_acc t dt, v_k)`` if ``v0 < v_k`` else ``max(v0 - a_dec t dt, v_k)``.
+    """
+    targets = np.asarray(targets, dtype=float)[:, None]
+    t = np.arange(steps + 1) * dt
+    v = np.where(v0 < targets, np.minimum(v0 + accel * t, targets), np.maximum(v0 - decel * t, targets))
     s = np.concatenate([np.zeros((len(targets), 1)), np.cumsum(v[:, 1:] * dt, axis=1)], axis=1)
     return v, s
 
 
-def candidate_paths(scene: Scene, config: AnchorConfig) -> list[tuple[str, float, np.ndarray, np.ndarray, float]]:
-    """Bézier-joined paths: (lane id, join time, xy (P, 2), s (P,), speed limit) per candidate path."""
+def candidate_paths(
+    scene: Scene, config: AnchorConfig, here: str | None = None
+) -> list[tuple[str, float, np.ndarray, np.ndarray, float]]:
+    """Bézier-joined paths: (lane id, join time, xy (P, 2), s (P,), speed limit) per candidate path.
+    ``here`` is the ego's current lane (``paths.current_lane``; computed when not given)."""
     ego = scene.ego
     road = scene.map
     start = np.array([ego.x, ego.y, ego.heading])
-    here = current_lane(scene)
+    here = current_lane(scene) if here is None else here
     lanes = [here, road.lanes[here].left, road.lanes[here].right]
     route_here, _ = road.nearest_lane(start[:2], ego.heading, candidates=scene.route.lane_ids)
     lanes.append(route_here)
@@ -140,19 +144,22 @@ def generate_anchors(
     u_max: np.ndarray,
     vehicle: VehicleParams,
     lqr: LQRConfig | None = None,
+    here: str | None = None,
 ) -> AnchorSet:
     """Candidates from paths x speed profiles, tracked, scored by ``score_fn`` (states (1, C, T+1, 7)
-    -> (1, C)), and reduced to ``config.num_anchors`` by farthest-point sampling."""
+    -> (1, C)), and reduced to ``config.num_anchors`` by farthest-point sampling. ``here`` is the
+    ego's current lane (computed when not given)."""
     ego = scene.ego
-    paths = candidate_paths(scene, config)
+    paths = candidate_paths(scene, config, here)
+    kappa = np.asarray(config.speed_fractions)
+    targets = np.concatenate([kappa * limit for *_, limit in paths])
+    _, s_all = speed_profile(ego.speed, targets, config.reference_steps, config.accel, config.decel)
     refs, labels, path_of = [], [], []
-    for p, (lane_id, join_time, xy, s, limit) in enumerate(paths):
-        targets = np.asarray(config.speed_fractions) * limit
-        _, s_t = speed_profile(ego.speed, targets, config.reference_steps, config.accel, config.decel)
-        pos, heading = interpolate_polyline(xy, s, s_t)
+    for p, (lane_id, join_time, xy, s, _) in enumerate(paths):
+        pos, heading = interpolate_polyline(xy, s, s_all[p * len(kappa) : (p + 1) * len(kappa)])
         refs.append(np.concatenate([pos, heading[..., None]], axis=-1))
-        labels += [f"lane={lane_id} join={join_time:.1f}s kappa={k:.1f}" for k in config.speed_fractions]
-        path_of += [p] * len(targets)
+        labels += [f"lane={lane_id} join={join_time:.1f}s kappa={k:.1f}" for k in kappa]
+        path_of += [p] * len(kappa)
     references = np.concatenate(refs, axis=0)  # (C, R+1, 3)
     state0 = state_from_ego(ego)
     controls, _ = track(state0, references, vehicle, lqr or LQRConfig(), num_steps=config.horizon)

@@ -73,6 +73,7 @@ def refine(
     state0: np.ndarray,
     anchor_controls: np.ndarray,
     anchor_states: np.ndarray,
+    anchor_score: np.ndarray,
     score_fn: Callable[[np.ndarray], np.ndarray],
     trust_weights: np.ndarray,
     vehicle: VehicleParams,
@@ -82,7 +83,9 @@ def refine(
     """Run trust-region iCEM for all N anchors at once.
 
     ``score_fn`` maps states (N, S, T+1, 7) to the score S (N, S), sample row n judged against
-    anchor n's prediction. ``trust_weights`` (N,) are the lambda_i.
+    anchor n's prediction; ``anchor_score`` (N,) is S of the anchors themselves (already computed by
+    the caller; an anchor's objective is its score, its trust-region penalty being 0).
+    ``trust_weights`` (N,) are the lambda_i.
     """
     u_min, u_max = np.asarray(config.u_min), np.asarray(config.u_max)
     n_anchor, horizon, _ = anchor_controls.shape
@@ -93,7 +96,7 @@ def refine(
 
     best_u = anchor_controls.copy()
     best_x = anchor_states.copy()
-    best_j = objective(anchor_states[:, None])[:, 0]
+    best_j = np.asarray(anchor_score, dtype=float).copy()
     anchor_j = best_j.copy()
     mean = anchor_controls.copy()
     std = np.broadcast_to(config.rho * (u_max - u_min) / 2.0, mean.shape).copy()

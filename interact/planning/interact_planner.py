@@ -81,7 +81,8 @@ class InteractPlanner:
         rng = np.random.default_rng([cfg.seed, scene.timestep])
         state0 = state_from_ego(scene.ego)
         u_min, u_max = np.asarray(cfg.cem.u_min), np.asarray(cfg.cem.u_max)
-        norm = progress_normaliser(scene, cfg.anchors)
+        here = current_lane(scene)
+        norm = progress_normaliser(scene, cfg.anchors, here)
         timings: dict[str, float] = {}
 
         # 1. Anchors, ranked against an ego-independent constant-velocity forecast.
@@ -90,7 +91,8 @@ class InteractPlanner:
         rank_ctx = build_context(scene, cv, cfg.score)
         if cfg.use_anchors:
             anchors = generate_anchors(
-                scene, lambda x: self._terms(x, rank_ctx, norm).total, cfg.anchors, u_min, u_max, vehicle, cfg.lqr
+                scene, lambda x: self._terms(x, rank_ctx, norm).total, cfg.anchors, u_min, u_max, vehicle, cfg.lqr,
+                here,
             )
         else:
             anchors = hold_course_anchors(state0, cfg.anchors, vehicle)
@@ -109,8 +111,8 @@ class InteractPlanner:
         weights = np.where(collides | (not cfg.use_anchors), 0.0, cfg.cem.trust_region_weight)
         if cfg.use_refinement:
             result = refine(
-                state0, anchors.controls, anchors.states, lambda x: self._terms(x, ctx, norm).total,
-                weights, vehicle, cfg.cem, rng,
+                state0, anchors.controls, anchors.states, anchor_terms.total[:, 0],
+                lambda x: self._terms(x, ctx, norm).total, weights, vehicle, cfg.cem, rng,
             )
             refined, refined_u, history = result.states, result.controls, result.history
         else:
@@ -146,11 +148,11 @@ def _ms(t: float) -> float:
     return 1e3 * (time.perf_counter() - t)
 
 
-def progress_normaliser(scene: Scene, config: AnchorConfig) -> float:
-    """Distance [m] the fastest speed profile (kappa = 1 at the current lane's limit, Eq. 1-2)
-    covers over the horizon. A property of the scene alone, so a candidate's progress score never
-    depends on which other candidates share its batch."""
-    limit = scene.map.lanes[current_lane(scene)].speed_limit or config.fallback_speed_limit
+def progress_normaliser(scene: Scene, config: AnchorConfig, here: str) -> float:
+    """Distance [m] the fastest speed profile (kappa = 1 at the limit of the current lane ``here``,
+    Eq. 1-2) covers over the horizon. A property of the scene alone, so a candidate's progress score
+    never depends on which other candidates share its batch."""
+    limit = scene.map.lanes[here].speed_limit or config.fallback_speed_limit
     _, s = speed_profile(scene.ego.speed, np.array([limit]), config.horizon, config.accel, config.decel)
     return max(float(s[0, -1]), 1.0)
 
