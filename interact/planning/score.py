@@ -57,7 +57,7 @@ structure, the same at-fault logic, ignore rules and filtered signals, with grad
 * ``progress`` = clip((Δs - w_lat (|d_T| - |d_0|)) / N, -1, 1) with Δs = s(c_T) - s(c_0) not clipped and d
   the lateral offset of the centre from the route (goal-lane) centreline: not gated, negative when the
   ego falls back, and pulled laterally toward the goal lane;
-* ``ttc`` = min over steps t and agents of q = 1 - α ω (1 - h((τ - τ_lo) / (τ_hi - τ_lo))), the agent read at
+* ``ttc`` = min over steps t (every ``ttc_step_stride``-th) and agents of q = 1 - α ω (1 - h((τ - τ_lo) / (τ_hi - τ_lo))), the agent read at
   the same step t. In the ego box frame the agent centre is at (x, y); with its half extents e_lon, e_lat
   along / across the ego heading e, the bumper gap is g = x - l/2 - e_lon and the lateral clearance
   c = |y| - w/2 - e_lat; the closing speed is v_c = v_ego - u_agent . e and τ = max(g, 0) / v_c (∞ unless
@@ -164,6 +164,10 @@ class ScoreConfig:
     """τ_lo [s], chosen here: at or below it a closing agent in the corridor scores 0."""
     ttc_time_hi: float = 1.6
     """τ_hi [s], chosen here: from it on 1; [τ_lo, τ_hi] is centred on nuPlan's 0.95 s bound (§3.4)."""
+    ttc_step_stride: int = 2
+    """Continuous TTC is evaluated at every ``r``-th step (chosen here: 2, i.e. 5 Hz, the rate of PDM's
+    occupancy maps, §2.6). The term is a smooth function of gap and closing speed, so its minimum over
+    time barely changes, and it is the costliest pair term of the CEM's inner loop."""
     ttc_lateral_margin: float = 0.5
     """m_lat [m], chosen here: lateral clearance at which an agent leaves the ego's corridor."""
     comfort_scale: float = 0.2
@@ -187,6 +191,8 @@ class ScoreConfig:
             raise ValueError(f"ttc_offsets_steps must be non-negative steps, got {self.ttc_offsets_steps}")
         if not 0 <= self.ttc_time_lo < self.ttc_time_hi:
             raise ValueError("need 0 <= ttc_time_lo < ttc_time_hi")
+        if self.ttc_step_stride < 1:
+            raise ValueError(f"ttc_step_stride must be >= 1, got {self.ttc_step_stride}")
         if self.occupancy_sample_steps < 1 or self.jerk_smoothing_window < 3 or self.yaw_window < 4:
             raise ValueError("need occupancy_sample_steps >= 1, jerk_smoothing_window >= 3, yaw_window >= 4")
         scales = (self.collision_depth_scale, self.offroad_scale, self.ttc_lateral_margin, self.comfort_scale,
@@ -728,6 +734,8 @@ def _ttc_continuous(ego: _Ego, ctx: ScoringContext, tidx: np.ndarray, triples: t
     num_anchors, num_samples, num_times = ego.speed.shape
     ttc = np.ones(num_anchors * num_samples)
     k, t, a = triples
+    strided = t % cfg.ttc_step_stride == 0
+    k, t, a = k[strided], t[strided], a[strided]
     row = k * num_times + t
     agent = _agent_index(ctx, ego.kp[k], tidx[t], a)
     # The corridor test per sample, bounding the agent by its half-diagonal, on the (n, S) pairs, the largest
@@ -823,21 +831,23 @@ def _offroad_excursion(ego: _Ego, ctx: ScoringContext) -> np.ndarray:
     """δ (K, S): the largest signed distance [m] of any box corner outside the drivable area, 0 if none.
 
     The bilinear signed distance at a point lies within a cell diagonal of the value of its nearest
-    cell, so corners whose nearest cell is deeper inside than two cells contribute 0 exactly; only the
-    states with a corner nearer the boundary are evaluated bilinearly (``RoadMap.signed_distance``).
+    cell, so corners whose nearest cell is deeper inside than a cell diagonal contribute 0 exactly;
+    only the corners nearer the boundary are evaluated bilinearly (``RoadMap.signed_distance``).
     """
     grid, sdf = ctx.road.raster.grid, ctx.road.raster.sdf.reshape(-1)
     x, y = _corners_xy(ego, ctx.vehicle)  # (4, K, S, T+1) each
     # nearest cell, clamped to the raster: its border is a non-drivable margin, so outside points are kept
     col = np.minimum(np.maximum((x - grid.x0) / grid.resolution, 0.0), grid.shape[1] - 1).astype(np.intp)
     row = np.minimum(np.maximum((y - grid.y0) / grid.resolution, 0.0), grid.shape[0] - 1).astype(np.intp)
-    coarse = sdf[row * grid.shape[1] + col]
-    coarse = np.maximum(np.maximum(coarse[0], coarse[1]), np.maximum(coarse[2], coarse[3]))
+    coarse = sdf[row * grid.shape[1] + col].reshape(4, -1)
     worst = np.zeros(ego.speed.size)
-    near_edge = np.flatnonzero(coarse > -2.0 * grid.resolution)
-    if near_edge.size:
-        corners = np.stack([x.reshape(4, -1).take(near_edge, axis=1), y.reshape(4, -1).take(near_edge, axis=1)], -1)
-        worst[near_edge] = np.maximum(ctx.road.signed_distance(corners).max(axis=0), 0.0)
+    # the bilinear value lies within a cell diagonal of the nearest cell's: only corners nearer the
+    # boundary than that can be outside
+    corner, state = np.nonzero(coarse > -np.sqrt(2.0) * grid.resolution)
+    if state.size:
+        flat = corner * ego.speed.size + state
+        corners = np.stack([x.reshape(-1).take(flat), y.reshape(-1).take(flat)], axis=-1)
+        np.maximum.at(worst, state, np.maximum(ctx.road.signed_distance(corners), 0.0))
     worst = worst.reshape(ego.speed.shape)
     return worst.max(axis=-1)
 
