@@ -4,7 +4,7 @@ trust-region iCEM -> argmax selection."""
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -54,16 +54,18 @@ class InteractPlanner:
 
     name = "interact"
 
-    def __init__(self, config: InteractConfig = InteractConfig(), predictor: Predictor | None = None,
+    def __init__(self, config: InteractConfig | None = None, predictor: Predictor | None = None,
                  vehicle: VehicleParams | None = None):
-        self.config = config
+        self.config = config if config is not None else InteractConfig()
         self.predictor = predictor if predictor is not None else ConstantVelocityPredictor()
         self.vehicle = vehicle
         self._cv = ConstantVelocityPredictor()
 
     def plan(self, scene: Scene) -> PlanResult:
+        if self.vehicle is not None:  # one vehicle for dynamics and scoring alike
+            scene = replace(scene, vehicle=self.vehicle)
         scene.validate()  # invalid input is the caller's error: raise InvalidSceneError
-        vehicle = self.vehicle or scene.vehicle
+        vehicle = scene.vehicle
         t_start = time.perf_counter()
         try:
             return self._plan(scene, vehicle, t_start)
