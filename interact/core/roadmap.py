@@ -22,6 +22,7 @@ different chords and would otherwise leave a thin wedge of non-drivable cells be
 from __future__ import annotations
 
 import enum
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -296,6 +297,12 @@ def _build_raster(road: RoadMap) -> MapRaster:
     extent = hi - lo
     if extent[0] * extent[1] / res**2 > MAX_RASTER_CELLS:
         res = float(np.sqrt(extent[0] * extent[1] / MAX_RASTER_CELLS))
+        warnings.warn(
+            f"map extent {extent[0]:.0f} x {extent[1]:.0f} m exceeds {MAX_RASTER_CELLS} cells at "
+            f"{road.resolution} m: rasters use {res:.2f} m cells (crop the map around the ego to keep "
+            f"{road.resolution} m)",
+            stacklevel=3,
+        )
     shape = (int(np.ceil(extent[1] / res)), int(np.ceil(extent[0] / res)))
     grid = Grid(float(lo[0]), float(lo[1]), res, shape)
 

@@ -57,8 +57,9 @@ structure, the same at-fault logic, ignore rules and filtered signals, with grad
 * ``progress`` = clip((Δs - w_lat (|d_T| - |d_0|)) / N, -1, 1) with Δs = s(c_T) - s(c_0) not clipped and d
   the lateral offset of the centre from the route (goal-lane) centreline: not gated, negative when the
   ego falls back, and pulled laterally toward the goal lane;
-* ``ttc`` = min over steps t (every ``ttc_step_stride``-th) and agents of q = 1 - α ω (1 - h((τ - τ_lo) / (τ_hi - τ_lo))), the agent read at
-  the same step t. In the ego box frame the agent centre is at (x, y); with its half extents e_lon, e_lat
+* ``ttc`` = min over steps t (every ``ttc_step_stride``-th) and agents of
+  q = 1 - α ω (1 - h((τ - τ_lo) / (τ_hi - τ_lo))), the agent read at the same step t.
+  In the ego box frame the agent centre is at (x, y); with its half extents e_lon, e_lat
   along / across the ego heading e, the bumper gap is g = x - l/2 - e_lon and the lateral clearance
   c = |y| - w/2 - e_lat; the closing speed is v_c = v_ego - u_agent . e and τ = max(g, 0) / v_c (∞ unless
   v_c > 0, so only slower agents ahead count); h(u) = 3u² - 2u³ on [0, 1]; ω = clip(1 - c / m_lat, 0, 1)
@@ -840,16 +841,14 @@ def _offroad_excursion(ego: _Ego, ctx: ScoringContext) -> np.ndarray:
     col = np.minimum(np.maximum((x - grid.x0) / grid.resolution, 0.0), grid.shape[1] - 1).astype(np.intp)
     row = np.minimum(np.maximum((y - grid.y0) / grid.resolution, 0.0), grid.shape[0] - 1).astype(np.intp)
     coarse = sdf[row * grid.shape[1] + col].reshape(4, -1)
-    worst = np.zeros(ego.speed.size)
+    outside = np.zeros(coarse.shape)
     # the bilinear value lies within a cell diagonal of the nearest cell's: only corners nearer the
     # boundary than that can be outside
-    corner, state = np.nonzero(coarse > -np.sqrt(2.0) * grid.resolution)
-    if state.size:
-        flat = corner * ego.speed.size + state
+    flat = np.flatnonzero(coarse > -np.sqrt(2.0) * grid.resolution)
+    if flat.size:
         corners = np.stack([x.reshape(-1).take(flat), y.reshape(-1).take(flat)], axis=-1)
-        np.maximum.at(worst, state, np.maximum(ctx.road.signed_distance(corners), 0.0))
-    worst = worst.reshape(ego.speed.shape)
-    return worst.max(axis=-1)
+        outside.reshape(-1)[flat] = np.maximum(ctx.road.signed_distance(corners), 0.0)
+    return outside.max(axis=0).reshape(ego.speed.shape).max(axis=-1)
 
 
 def _corners_xy(ego: _Ego, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
