@@ -18,7 +18,14 @@ from interact.planning.cem import CEMConfig, refine
 from interact.planning.paths import current_lane
 from interact.planning.pdm_closed import braking_fallback
 from interact.planning.result import PlanResult
-from interact.planning.score import ScoreConfig, ScoreTerms, build_context, score_continuous, score_discrete
+from interact.planning.score import (
+    ScoreConfig,
+    ScoreTerms,
+    ScoringContext,
+    build_context,
+    score_continuous,
+    score_discrete,
+)
 from interact.prediction.base import Predictor
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 
@@ -140,7 +147,7 @@ class InteractPlanner:
                     "progress_norm_m": norm, "num_candidates": len(anchors.candidate_scores)},
         )
 
-    def _terms(self, states: np.ndarray, ctx, norm: float) -> ScoreTerms:
+    def _terms(self, states: np.ndarray, ctx: ScoringContext, norm: float) -> ScoreTerms:
         if self.config.continuous_score:
             return score_continuous(states, ctx, norm)
         return score_discrete(states, ctx, norm)
