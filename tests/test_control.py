@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from interact.core.control import LQRConfig, lqr_command, reference_profiles, track
-from interact.core.dynamics import StateIndex, rollout
+from interact.core.dynamics import StateIndex, rollout, step
 from interact.core.geometry import wrap_angle
 from interact.core.timing import DT
 from interact.core.types import VehicleParams
@@ -231,3 +231,72 @@ def test_reversing_reference(lags):
     assert states[0, -1, StateIndex.SPEED] < -1.0
     np.testing.assert_allclose(rollout(s0, controls, PARAMS, lags=lags, allow_reverse=True), states, rtol=0.0,
                                atol=1e-9)
+
+
+@pytest.mark.parametrize(("lags", "allow_reverse"), [(False, False), (True, False), (False, True), (True, True)])
+def test_track_steps_the_dynamics_kernel(lags, allow_reverse):
+    # The closed loop runs dynamics' bicycle kernel, so its states are exactly step() applied to its controls.
+    # Numba's on-disk cache misses edits in another file: a track compiled against an older kernel fails here.
+    reference, states0 = _reference_batch()
+    reference = np.concatenate([reference, arc_poses(-2.0 * np.arange(41) * DT, 0.0)[None]])  # and one backing up
+    states0 = np.concatenate([states0, state(speed=1.0)[None]])
+    controls, states = track(states0, reference, PARAMS, lags=lags, allow_reverse=allow_reverse)
+    s = states0
+    for t in range(controls.shape[1]):
+        s = step(s, controls[:, t], PARAMS, lags=lags, allow_reverse=allow_reverse)
+        np.testing.assert_array_equal(states[:, t + 1], s)
+
+
+@pytest.mark.parametrize("batch", [1, 15, 30, 150])
+def test_rows_are_tracked_independently(batch):
+    # Any batch size: each row equals that row tracked alone, bit for bit; readonly / strided inputs are fine.
+    reference, states0 = _reference_batch()
+    rng = np.random.default_rng(batch)
+    rows = np.arange(batch) % len(reference)
+    reference = reference[rows] + rng.normal(0.0, 0.01, (batch, 41, 3))
+    states0 = states0[rows] + rng.normal(0.0, [0.2, 0.2, 0.02, 0.3, 0.1, 0.01, 0.0], (batch, 7))
+    controls, states = track(states0, reference[:, ::2], PARAMS, num_steps=30, lags=True)
+    assert controls.shape == (batch, 30, 2) and states.shape == (batch, 31, 7)
+    for b in {0, batch // 2, batch - 1}:
+        single = track(np.broadcast_to(states0[b], (7,)), reference[b : b + 1, ::2], PARAMS, num_steps=30, lags=True)
+        np.testing.assert_array_equal(controls[b], single[0][0])
+        np.testing.assert_array_equal(states[b], single[1][0])
+
+
+def test_reference_profiles_equal_dense_normal_equations():
+    # The banded solves against the normal equations of the module docstring assembled and solved densely, on
+    # noisy references that stop, stand and start again (where the curvature system is nearly singular).
+    config = LQRConfig()
+    reference, _ = _reference_batch()
+    rng = np.random.default_rng(5)
+    reference = np.concatenate([reference, reference + rng.normal(0.0, 0.02, reference.shape)])
+    velocity, curvature = reference_profiles(reference, DT, config)
+    disp = np.diff(reference, axis=1)
+    m = disp.shape[1]
+    second, first = np.diff(np.eye(m), n=2, axis=0), np.diff(np.eye(m), axis=0)
+    normal_v = DT**2 * np.eye(m) + config.jerk_penalty / DT**2 * second.T @ second
+    heading = reference[:, :-1, 2]
+    along = disp[..., 0] * np.cos(heading) + disp[..., 1] * np.sin(heading)
+    for b in range(len(reference)):
+        v = np.linalg.solve(normal_v, DT * along[b])
+        np.testing.assert_allclose(velocity[b, :-1], v, rtol=0.0, atol=1e-12)
+        normal_k = np.diag(DT**2 * v**2) + config.curvature_rate_penalty / DT**2 * first.T @ first
+        normal_k[0, 0] += 1e-10
+        kappa = np.linalg.solve(normal_k, DT * v * wrap_angle(disp[b, :, 2]))
+        np.testing.assert_allclose(curvature[b, :-1], kappa, rtol=0.0, atol=1e-12)
+    np.testing.assert_array_equal(velocity[:, -1], velocity[:, -2])
+    np.testing.assert_array_equal(curvature[:, -1], curvature[:, -2])
+
+
+def test_short_references_and_single_steps():
+    # N = 2 (one displacement: 1x1 systems) and num_steps 0 / 1, as the simulator's per-step controller calls it.
+    reference, states0 = _reference_batch()
+    controls, states = track(states0[0], reference[:1, :2], PARAMS, num_steps=1)
+    assert controls.shape == (1, 1, 2) and states.shape == (1, 2, 7) and np.all(np.isfinite(states))
+    velocity, _ = reference_profiles(reference[:, :2])
+    (dx, dy), heading = (reference[:, 1, :2] - reference[:, 0, :2]).T, reference[:, 0, 2]
+    # One sample: the displacement along the heading over dt (the jerk term needs three).
+    np.testing.assert_allclose(velocity[:, 0], (dx * np.cos(heading) + dy * np.sin(heading)) / DT, rtol=1e-12)
+    controls, states = track(states0, reference, PARAMS, num_steps=0)
+    assert controls.shape == (5, 0, 2)
+    np.testing.assert_array_equal(states[:, 0], states0)

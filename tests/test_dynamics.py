@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from interact.core.dynamics import StateIndex, rollout, step
+from interact.core.dynamics import StateIndex, _wrap, rollout, step
+from interact.core.geometry import wrap_angle
 from interact.core.timing import DT
 from interact.core.types import VehicleParams
 
@@ -155,3 +156,46 @@ def test_batch_broadcasting_of_state0_and_controls():
         states = rollout(many, controls[0, 0], PARAMS, lags=lags)
         assert states.shape == (5, 21, 7)
         np.testing.assert_allclose(states[4], rollout(many[4], controls[0, 0], PARAMS, lags=lags), atol=1e-12)
+
+
+def test_step_takes_any_array_layout():
+    # Read-only broadcast views, strided and Fortran-ordered arrays, float32 and integers: the same numbers as
+    # C-contiguous float64 input.
+    state0, controls = _saturating_batch()
+    expected = step(state0, controls[:, 0], PARAMS)
+    np.testing.assert_array_equal(step(np.asfortranarray(state0), np.asfortranarray(controls[:, 0]), PARAMS),
+                                  expected)
+    np.testing.assert_array_equal(step(state0, controls.transpose(1, 0, 2)[0], PARAMS), expected)
+    np.testing.assert_array_equal(step(np.broadcast_to(state0[0], (3, 7)), controls[0, 0], PARAMS),
+                                  np.tile(step(state0[0], controls[0, 0], PARAMS), (3, 1)))
+    np.testing.assert_array_equal(step(state0.astype(np.float32), controls[:, 0].astype(np.float32), PARAMS),
+                                  step(state0.astype(np.float32).astype(float), controls[:, 0].astype(np.float32)
+                                       .astype(float), PARAMS))
+    np.testing.assert_array_equal(step(np.array([0, 0, 0, 5, 0, 0, 0]), np.array([1, 0]), PARAMS),
+                                  step(np.array([0.0, 0, 0, 5, 0, 0, 0]), np.array([1.0, 0]), PARAMS))
+
+
+def test_stored_acceleration_is_the_command_unless_clamped():
+    # Without lags the applied acceleration is the command itself (as in rollout's cumulative sums); only a
+    # stop at speed 0 replaces it by the deceleration that reaches 0.
+    state0 = np.array([[0.0, 0.0, 0.0, 3.0, 0.7, 0.0, 0.0], [0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0]])
+    command = np.array([[0.3, 0.0], [-2.0, 0.0]])
+    nxt = step(state0, command, PARAMS)
+    assert nxt[0, StateIndex.ACCEL] == 0.3 and nxt[0, StateIndex.SPEED] == 3.0 + 0.3 * DT
+    assert nxt[1, StateIndex.SPEED] == 0.0 and nxt[1, StateIndex.ACCEL] == -0.1 / DT
+
+
+def test_nan_commands_propagate():
+    # A NaN command must show, not be clipped onto the steering bound or held at speed 0.
+    nxt = step(np.array([0.0, 0.0, 0.0, 5.0, 0.0, 0.1, 0.0]), np.array([np.nan, np.nan]), PARAMS)
+    assert np.isnan(nxt[[StateIndex.SPEED, StateIndex.ACCEL, StateIndex.STEER, StateIndex.YAW_RATE]]).all()
+    assert np.isfinite(nxt[[StateIndex.X, StateIndex.Y, StateIndex.HEADING]]).all()
+
+
+def test_wrap_kernel_equals_wrap_angle():
+    # The kernels' scalar wrap and geometry.wrap_angle are the same expression; keep them bit for bit equal.
+    angles = np.concatenate([
+        np.linspace(-50.0, 50.0, 4001), np.pi * np.arange(-9, 10), np.nextafter(np.pi * np.arange(-9, 10), 0.0),
+        [0.0, -0.0, 1e-300, -1e-300, 1e6 + 0.5, -1e6 - 0.5],
+    ])
+    np.testing.assert_array_equal([_wrap(a) for a in angles], wrap_angle(angles))

@@ -16,7 +16,8 @@ Reference profiles (nuPlan ``tracker_utils``), from the ``M = N - 1`` pose displ
 nuPlan solves these in the unknowns (v_0, a) and (kappa_0, r) with dense pseudo-inverses. The maps to the
 profile values are invertible (a_j = (v_{j+1} - v_j) / h, r_j likewise), so solving for the profiles
 directly gives the same minimisers with banded normal matrices: one pentadiagonal matrix shared by all
-rows (|u_k| = 1) for the velocities and one tridiagonal matrix per row for the curvatures.
+rows (|u_k| = 1) for the velocities and one tridiagonal matrix per row for the curvatures, both symmetric
+positive definite and solved by banded elimination without pivoting.
 
 The profiles have M samples (times 0 .. M-1); they are padded to N with the last sample, which is
 exactly nuPlan's ``np.interp`` clamping beyond the last profile time.
@@ -36,18 +37,24 @@ Control law at reference index t (indices clamp to N - 1):
         u = -(B^T Q_lat err) / (B^T Q_lat B + r_lat).
 
 The unit upper-triangular A_k compose in closed form (E_01 E_12 = E_02, E_12 E_01 = 0), so the horizon
-is a few cumulative sums over a (B, H) array; the only Python loop in ``track`` is over time steps.
+is a few running sums over k.
+
+The planners track small batches (1-30 references, 1-80 steps), where numpy would spend its time in call
+overhead, so the fit, the control law and the closed loop are numba kernels working row by row on scalars
+(``@njit(cache=True)``, serial: the planner shares a 2-core machine with the simulator); the public functions
+check and convert their inputs and call them. The closed loop steps the bicycle kernel of
+``interact.core.dynamics``, the one ``step`` runs.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
-from scipy.linalg import solve_banded
+from numba import njit
 
-from interact.core.dynamics import STATE_DIM, StateIndex, step
-from interact.core.geometry import wrap_angle
+from interact.core.dynamics import STATE_DIM, StateIndex, _Bicycle, _bicycle, _bicycle_step, _kernel_array, _wrap
 from interact.core.timing import DT
 from interact.core.types import VehicleParams
 
@@ -91,11 +98,114 @@ class LQRConfig:
             raise ValueError(f"r weights must be > 0, got {self.r_longitudinal}, {self.r_lateral}")
 
 
+class _Gains(NamedTuple):
+    """Scalars of the control-law kernel: ``LQRConfig``, the wheel base and dt as a numba-friendly record."""
+
+    q_longitudinal: float
+    r_longitudinal: float
+    q_lateral_0: float
+    """q_lateral = (q_lateral_0, q_lateral_1, q_lateral_2): lateral error, heading error, steering angle."""
+    q_lateral_1: float
+    q_lateral_2: float
+    r_lateral: float
+    tracking_horizon: int
+    stopping_proportional_gain: float
+    stopping_velocity: float
+    wheel_base: float
+    """L [m]."""
+    dt: float
+    """h [s]."""
+
+
+def _gains(config: LQRConfig, params: VehicleParams, dt: float) -> _Gains:
+    """The kernel record of ``config`` with the wheel base of ``params`` and time step ``dt`` [s]."""
+    q0, q1, q2 = (float(q) for q in config.q_lateral)
+    return _Gains(
+        float(config.q_longitudinal), float(config.r_longitudinal), q0, q1, q2, float(config.r_lateral),
+        int(config.tracking_horizon), float(config.stopping_proportional_gain), float(config.stopping_velocity),
+        float(params.wheel_base), float(dt),
+    )
+
+
 def _check_poses(poses: np.ndarray) -> np.ndarray:
     poses = np.asarray(poses, dtype=float)
     if poses.ndim != 3 or poses.shape[-1] != 3 or poses.shape[1] < 2:
         raise ValueError(f"reference poses must have shape (B, N >= 2, 3), got {poses.shape}")
-    return poses
+    return _kernel_array(poses)
+
+
+@njit(cache=True)
+def _add_difference_gram(band: np.ndarray, stencil: np.ndarray, weight: float) -> None:
+    """band += weight * D^T D for the difference operator D whose rows are ``stencil`` at columns j .. j + p.
+
+    ``band`` (p + 1, M) stores a symmetric banded matrix by its upper diagonals: band[k, i] = A[i, i + k].
+    """
+    p, m = len(stencil) - 1, band.shape[1]
+    for j in range(m - p):
+        for i in range(p + 1):
+            for k in range(p + 1 - i):
+                band[k, j + i] += weight * stencil[i] * stencil[i + k]
+
+
+@njit(cache=True)
+def _solve_spd_banded(band: np.ndarray, rhs: np.ndarray) -> None:
+    """Solve A x = rhs in place (rhs becomes x, band is overwritten) for a symmetric positive definite A in the
+    upper band storage of ``_add_difference_gram``, by Gaussian elimination without pivoting (stable for SPD).
+
+    On the tridiagonal curvature systems (diagonally dominant) this is operation for operation LAPACK's gtsv,
+    which never pivots there.
+    """
+    p, m = band.shape[0] - 1, band.shape[1]
+    for i in range(m):
+        for k in range(1, min(p, m - 1 - i) + 1):
+            factor = band[k, i] / band[0, i]  # L[i + k, i], the lower entry being the upper one by symmetry
+            for j in range(k, min(p, m - 1 - i) + 1):
+                band[j - k, i + k] -= factor * band[j, i]
+            rhs[i + k] -= factor * rhs[i]
+    for i in range(m - 1, -1, -1):
+        x = rhs[i]
+        for k in range(1, min(p, m - 1 - i) + 1):
+            x -= band[k, i] * rhs[i + k]
+        rhs[i] = x / band[0, i]
+
+
+@njit(cache=True)
+def _fit_profiles(
+    poses: np.ndarray, dt: float, jerk_penalty: float, curvature_rate_penalty: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``reference_profiles`` for C-contiguous poses (B, N, 3): velocity (B, N), curvature (B, N)."""
+    batch, n = poses.shape[:2]
+    m = n - 1
+    velocity = np.empty((batch, n))
+    curvature = np.empty((batch, n))
+    # Velocity: (h^2 I + jerk_penalty / h^2 D2^T D2) v = h (u_k . d_k), one matrix for all rows (|u_k| = 1);
+    # D2 is the (M-2, M) second difference, a_{j+1} - a_j = (D2 v)_j / h.
+    normal_v = np.zeros((3, m))
+    _add_difference_gram(normal_v, np.array([1.0, -2.0, 1.0]), jerk_penalty / dt**2)
+    normal_v[0] += dt**2
+    # Curvature: (diag(h^2 v^2) + curvature_rate_penalty / h^2 D1^T D1 + 1e-10 e_0 e_0^T) kappa = h v psi with
+    # D1 the first difference, r_j = (D1 kappa)_j / h; tridiagonal, one per row.
+    rate_gram = np.zeros((2, m))
+    _add_difference_gram(rate_gram, np.array([-1.0, 1.0]), curvature_rate_penalty / dt**2)
+    band_v, band_k = np.empty((3, m)), np.empty((2, m))
+    v, psi = np.empty(m), np.empty(m)
+    for b in range(batch):
+        for k in range(m):
+            heading = poses[b, k, 2]
+            dx, dy = poses[b, k + 1, 0] - poses[b, k, 0], poses[b, k + 1, 1] - poses[b, k, 1]
+            v[k] = dt * (dx * np.cos(heading) + dy * np.sin(heading))
+            psi[k] = _wrap(poses[b, k + 1, 2] - heading)
+        band_v[:] = normal_v  # factorised again per row: O(M), no dearer than applying a stored factor
+        _solve_spd_banded(band_v, v)
+        band_k[:] = rate_gram
+        for k in range(m):
+            band_k[0, k] += dt**2 * v[k] ** 2
+            psi[k] *= dt * v[k]
+        band_k[0, 0] += INITIAL_CURVATURE_PENALTY
+        _solve_spd_banded(band_k, psi)
+        velocity[b, :m], curvature[b, :m] = v, psi
+        velocity[b, m], curvature[b, m] = v[m - 1], psi[m - 1]
+    return velocity, curvature
 
 
 def reference_profiles(
@@ -110,37 +220,69 @@ def reference_profiles(
         velocity [m/s] and curvature [1/m], each (B, N); sample k belongs to time k * dt, the last
         sample repeats the one before it (nuPlan clamps beyond its N - 1 fitted samples).
     """
-    poses = _check_poses(poses)
-    disp = np.diff(poses, axis=1)  # (B, M, 3)
-    batch, m = disp.shape[:2]
-    heading = poses[:, :-1, 2]
+    return _fit_profiles(_check_poses(poses), float(dt), float(config.jerk_penalty),
+                         float(config.curvature_rate_penalty))
 
-    # Velocity: normal equations (h^2 I + jerk_penalty / h^2 D2^T D2) v = h (u_k . d_k), one matrix for all
-    # rows (|u_k| = 1); D2 is the (M-2, M) second difference, a_{j+1} - a_j = (D2 v)_j / h.
-    along = disp[..., 0] * np.cos(heading) + disp[..., 1] * np.sin(heading)  # (B, M)
-    second = np.diff(np.eye(m), n=2, axis=0)
-    normal_v = dt**2 * np.eye(m) + config.jerk_penalty / dt**2 * second.T @ second
-    velocity = np.linalg.solve(normal_v, dt * along.T).T  # (B, M)
 
-    # Curvature: (diag(h^2 v^2) + curvature_rate_penalty / h^2 D1^T D1 + 1e-10 e_0 e_0^T) kappa = h v psi
-    # with D1 the first difference, r_j = (D1 kappa)_j / h. Tridiagonal per row; the B systems are stacked
-    # into one block-diagonal band so that a single banded solve handles the whole batch.
-    rate_weight = config.curvature_rate_penalty / dt**2
-    links = np.zeros(m)  # how many difference terms each kappa_k takes part in
-    links[:-1] += 1.0
-    links[1:] += 1.0
-    diag = dt**2 * velocity**2 + rate_weight * links
-    diag[:, 0] += INITIAL_CURVATURE_PENALTY
-    off = np.full((batch, m), -rate_weight)
-    off[:, -1] = 0.0  # no coupling between consecutive rows' systems
-    band = np.zeros((3, batch * m))
-    band[0, 1:] = off.ravel()[:-1]
-    band[1] = diag.ravel()
-    band[2, :-1] = off.ravel()[:-1]
-    rhs_k = dt * velocity * wrap_angle(disp[..., 2])
-    curvature = solve_banded((1, 1), band, rhs_k.ravel()).reshape(batch, m)
+@njit(cache=True)
+def _command(
+    state: np.ndarray, velocity: np.ndarray, curvature: np.ndarray, poses: np.ndarray, t: int, g: _Gains
+) -> tuple[float, float]:
+    """The module docstring's control law for one row: (acceleration [m/s^2], steering rate [rad/s]) of state
+    (7,) at reference index t, with the row's profiles (N,) and poses (N, 3)."""
+    n, horizon, h = velocity.shape[0], g.tracking_horizon, g.dt
+    v0 = state[StateIndex.SPEED]
+    v_ref = velocity[min(t + horizon, n - 1)]
+    if v_ref <= g.stopping_velocity and v0 <= g.stopping_velocity:
+        return -g.stopping_proportional_gain * (v0 - v_ref), 0.0
 
-    return np.concatenate([velocity, velocity[:, -1:]], 1), np.concatenate([curvature, curvature[:, -1:]], 1)
+    # Longitudinal: one-step LQR on v_H = v_0 + (H h) a.
+    b_lon = horizon * h
+    accel = -b_lon * g.q_longitudinal * (v0 - v_ref) / (b_lon**2 * g.q_longitudinal + g.r_longitudinal)
+
+    # Lateral error state in the frame of the reference pose.
+    ref = poses[min(t, n - 1)]
+    dx, dy = state[StateIndex.X] - ref[0], state[StateIndex.Y] - ref[1]
+    e_lat = -dx * np.sin(ref[2]) + dy * np.cos(ref[2])
+    e_psi = _wrap(state[StateIndex.HEADING] - ref[2])
+    delta = state[StateIndex.STEER]
+
+    # Horizon composition. With a_k = v_k h (so A_k[0, 1] = a_k, A_k[1, 2] = a_k / L) and c_k = g_k[1]:
+    #   A = [[1, sum_k a_k, sum_{i<j} a_j a_i / L], [0, 1, sum_k a_k / L], [0, 0, 1]],
+    #   g = [sum_{i<j} a_j c_i, sum_k c_k, 0],   B = h [sum_{i<j} a_j i a_i / L, sum_k k a_k / L, H].
+    # The double sums take the running (exclusive) sums before step k is added.
+    sum_a = sum_c = sum_ka = pair_aa = pair_ac = pair_aka = 0.0
+    for k in range(horizon):
+        a = h * (v0 + (h * k) * accel)
+        c = -a * curvature[min(t + k, n - 1)]
+        pair_aa += a * sum_a
+        pair_ac += a * sum_c
+        pair_aka += a * sum_ka
+        sum_a += a
+        sum_c += c
+        sum_ka += k * a
+    inv_l = 1.0 / g.wheel_base
+    err0 = e_lat + sum_a * e_psi + inv_l * pair_aa * delta + pair_ac
+    err1 = _wrap(e_psi + inv_l * sum_a * delta + sum_c)
+    err2 = _wrap(delta)
+    b0 = h * inv_l * pair_aka
+    b1 = h * inv_l * sum_ka
+    b2 = h * horizon
+    steer_rate = -(b0 * g.q_lateral_0 * err0 + b1 * g.q_lateral_1 * err1 + b2 * g.q_lateral_2 * err2) / (
+        b0**2 * g.q_lateral_0 + b1**2 * g.q_lateral_1 + b2**2 * g.q_lateral_2 + g.r_lateral
+    )
+    return accel, steer_rate
+
+
+@njit(cache=True)
+def _commands(
+    state: np.ndarray, velocity: np.ndarray, curvature: np.ndarray, poses: np.ndarray, t: int, g: _Gains
+) -> np.ndarray:
+    """``_command`` for every row: (B, 2)."""
+    out = np.empty((state.shape[0], 2))
+    for b in range(state.shape[0]):
+        out[b, 0], out[b, 1] = _command(state[b], velocity[b], curvature[b], poses[b], t, g)
+    return out
 
 
 def lqr_command(
@@ -164,52 +306,26 @@ def lqr_command(
     Returns:
         (B, 2) acceleration [m/s^2] and steering rate [rad/s] commands.
     """
-    n = velocity_profile.shape[-1]
-    horizon = config.tracking_horizon
-    k = np.arange(horizon)
-    ref = reference_poses[:, min(t, n - 1)]  # (B, 3)
-    v0 = state[:, StateIndex.SPEED]
-    v_ref = velocity_profile[:, min(t + horizon, n - 1)]
-    kappa = curvature_profile[:, np.minimum(t + k, n - 1)]  # (B, H)
+    arrays = (state, velocity_profile, curvature_profile, reference_poses)
+    return _commands(*(_kernel_array(a) for a in arrays), int(t), _gains(config, params, dt))
 
-    # Longitudinal: one-step LQR on v_H = v_0 + (H h) a.
-    b_lon = horizon * dt
-    accel = -b_lon * config.q_longitudinal * (v0 - v_ref) / (b_lon**2 * config.q_longitudinal + config.r_longitudinal)
 
-    # Lateral error state in the frame of the reference pose.
-    dx, dy = state[:, StateIndex.X] - ref[:, 0], state[:, StateIndex.Y] - ref[:, 1]
-    cos_r, sin_r = np.cos(ref[:, 2]), np.sin(ref[:, 2])
-    e_lat = -dx * sin_r + dy * cos_r
-    e_psi = wrap_angle(state[:, StateIndex.HEADING] - ref[:, 2])
-    delta = state[:, StateIndex.STEER]
-
-    # Horizon composition. With a_k = v_k h (so A_k[0, 1] = a_k, A_k[1, 2] = a_k / L) and c_k = g_k[1]:
-    #   A = [[1, sum_k a_k, sum_{i<j} a_j a_i / L], [0, 1, sum_k a_k / L], [0, 0, 1]],
-    #   g = [sum_{i<j} a_j c_i, sum_k c_k, 0],   B = h [sum_{i<j} a_j i a_i / L, sum_k k a_k / L, H].
-    a = dt * (v0[:, None] + (dt * k) * accel[:, None])  # (B, H)
-    c = -a * kappa
-    ka = k * a
-    inv_l = 1.0 / params.wheel_base
-    sum_a = a.sum(axis=1)
-    # Exclusive prefix sums (sum over i < j) make the double sums single ones.
-    pair_aa = (a * (np.cumsum(a, axis=1) - a)).sum(axis=1)
-    pair_ac = (a * (np.cumsum(c, axis=1) - c)).sum(axis=1)
-    pair_aka = (a * (np.cumsum(ka, axis=1) - ka)).sum(axis=1)
-    err0 = e_lat + sum_a * e_psi + inv_l * pair_aa * delta + pair_ac
-    err1 = wrap_angle(e_psi + inv_l * sum_a * delta + c.sum(axis=1))
-    err2 = wrap_angle(delta)
-    b0 = dt * inv_l * pair_aka
-    b1 = dt * inv_l * ka.sum(axis=1)
-    b2 = dt * horizon
-    q0, q1, q2 = config.q_lateral
-    steer_rate = -(b0 * q0 * err0 + b1 * q1 * err1 + b2 * q2 * err2) / (
-        b0**2 * q0 + b1**2 * q1 + b2**2 * q2 + config.r_lateral
-    )
-
-    stop = (v_ref <= config.stopping_velocity) & (v0 <= config.stopping_velocity)
-    accel = np.where(stop, -config.stopping_proportional_gain * (v0 - v_ref), accel)
-    steer_rate = np.where(stop, 0.0, steer_rate)
-    return np.stack([accel, steer_rate], axis=-1)
+@njit(cache=True)
+def _track_rows(
+    state0: np.ndarray, poses: np.ndarray, velocity: np.ndarray, curvature: np.ndarray, num_steps: int,
+    g: _Gains, bike: _Bicycle,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The closed loop, row by row: controls (B, T, 2) and states (B, T+1, 7) from state0 (B, 7)."""
+    batch = state0.shape[0]
+    controls = np.empty((batch, num_steps, 2))
+    states = np.empty((batch, num_steps + 1, STATE_DIM))
+    for b in range(batch):
+        states[b, 0] = state0[b]
+        for t in range(num_steps):
+            accel, steer_rate = _command(states[b, t], velocity[b], curvature[b], poses[b], t, g)
+            controls[b, t, 0], controls[b, t, 1] = accel, steer_rate
+            _bicycle_step(states[b, t], accel, steer_rate, states[b, t + 1], bike)
+    return controls, states
 
 
 def track(
@@ -223,7 +339,7 @@ def track(
     allow_reverse: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop tracking: from state0 (7,) or (B, 7), follow reference rear-axle poses (B, N, 3) at dt whose
-    index 0 is the current time, for num_steps (default N-1) steps, propagating with
+    index 0 is the current time, for num_steps (default N-1) steps, propagating with the bicycle model of
     interact.core.dynamics.step(..., lags=lags, allow_reverse=allow_reverse).
     Returns (controls (B, num_steps, 2), states (B, num_steps+1, 7)).
 
@@ -235,11 +351,5 @@ def track(
     num_steps = n - 1 if num_steps is None else num_steps
     state = np.broadcast_to(np.asarray(state0, dtype=float), (batch, STATE_DIM)).copy()
     velocity, curvature = reference_profiles(reference_poses, dt, config)
-    controls = np.empty((batch, num_steps, 2))
-    states = np.empty((batch, num_steps + 1, STATE_DIM))
-    states[:, 0] = state
-    for t in range(num_steps):
-        controls[:, t] = lqr_command(state, velocity, curvature, reference_poses, t, params, config, dt)
-        state = step(state, controls[:, t], params, dt, lags=lags, allow_reverse=allow_reverse)
-        states[:, t + 1] = state
-    return controls, states
+    return _track_rows(state, reference_poses, velocity, curvature, int(num_steps), _gains(config, params, dt),
+                       _bicycle(params, dt, lags, allow_reverse))

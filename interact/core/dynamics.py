@@ -16,13 +16,20 @@ rollouts forbid reversing (``allow_reverse=False``): the speed stops at 0 and th
 acceleration is the one actually applied. An open-loop rollout is a chain of (filtered) cumulative
 sums; the rows where a saturation (speed at 0, steering at its bound) occurs are re-integrated
 step by step, so the result is exactly the sequential model.
+
+The step-by-step model is one numba kernel, ``_bicycle_step``: ``step``, ``rollout``'s saturated rows and
+the closed loop of ``interact.core.control.track`` all run it. Numba's on-disk cache does not notice edits
+in another file, so after changing a kernel here delete ``interact/core/__pycache__/*.nb[ic]`` (the test
+``test_track_steps_the_dynamics_kernel`` fails on a stale ``track``).
 """
 
 from __future__ import annotations
 
 import enum
+from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 from scipy.signal import lfilter
 
 from interact.core.geometry import wrap_angle
@@ -137,37 +144,95 @@ def _effective_commands(
     return accel, beta * rate_cmd
 
 
+class _Bicycle(NamedTuple):
+    """Scalars of the bicycle kernel (a numba-friendly record of ``VehicleParams`` and the step options)."""
+
+    dt: float
+    """Time step [s]."""
+    wheel_base: float
+    """L [m]."""
+    max_steering_angle: float
+    """|delta| bound [rad]."""
+    lags: bool
+    """Whether the first-order actuator lags act."""
+    alpha: float
+    """dt / (dt + tau_a), the acceleration lag's gain (used only with lags)."""
+    beta: float
+    """dt / (dt + tau_d), the steering-rate scale (used only with lags)."""
+    allow_reverse: bool
+    """False: the speed stops at 0."""
+
+
+def _bicycle(params: VehicleParams, dt: float, lags: bool, allow_reverse: bool) -> _Bicycle:
+    """The kernel record of ``params`` with time step ``dt`` [s] and the step options."""
+    return _Bicycle(
+        float(dt), params.wheel_base, params.max_steering_angle, bool(lags),
+        dt / (dt + params.accel_time_constant), dt / (dt + params.steering_time_constant), bool(allow_reverse),
+    )
+
+
+def _kernel_array(a: np.ndarray) -> np.ndarray:
+    """``a`` as the one array type the kernels are compiled for: float64, C-contiguous and writable (numba
+    types read-only arrays, e.g. ``np.broadcast_to`` views, separately and would compile every kernel again)."""
+    return np.require(a, dtype=float, requirements=("C", "W"))
+
+
+@njit(cache=True)
+def _wrap(angle: float) -> float:
+    """Scalar ``geometry.wrap_angle`` (same expression; the array version would allocate under numba)."""
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@njit(cache=True)
+def _bicycle_step(s: np.ndarray, accel_cmd: float, steer_rate_cmd: float, nxt: np.ndarray, bike: _Bicycle) -> None:
+    """One Euler step of the module docstring's model: writes the state after ``s`` (7,) into ``nxt`` (7,).
+
+    The acceleration lag restarts from the stored (applied) acceleration ``s[ACCEL]``, so a speed held at 0
+    also resets the filter state - which a filter run over the whole sequence would not.
+    """
+    v, a_prev, delta = s[StateIndex.SPEED], s[StateIndex.ACCEL], s[StateIndex.STEER]
+    accel, steer_rate = accel_cmd, steer_rate_cmd
+    if bike.lags:
+        accel = a_prev + bike.alpha * (accel_cmd - a_prev)
+        steer_rate = bike.beta * steer_rate_cmd
+    v_next = v + accel * bike.dt
+    if not bike.allow_reverse and v_next < 0.0:
+        v_next = 0.0
+        accel = (v_next - v) / bike.dt  # the deceleration that stops exactly at 0
+    delta_next = delta + steer_rate * bike.dt
+    if delta_next > bike.max_steering_angle:  # (a clip that, like np.clip, lets a NaN through)
+        delta_next = bike.max_steering_angle
+    elif delta_next < -bike.max_steering_angle:
+        delta_next = -bike.max_steering_angle
+    heading = s[StateIndex.HEADING]
+    nxt[StateIndex.X] = s[StateIndex.X] + v * np.cos(heading) * bike.dt
+    nxt[StateIndex.Y] = s[StateIndex.Y] + v * np.sin(heading) * bike.dt
+    nxt[StateIndex.HEADING] = _wrap(heading + v * np.tan(delta) / bike.wheel_base * bike.dt)
+    nxt[StateIndex.SPEED] = v_next
+    nxt[StateIndex.ACCEL] = accel
+    nxt[StateIndex.STEER] = delta_next
+    nxt[StateIndex.YAW_RATE] = v_next * np.tan(delta_next) / bike.wheel_base
+
+
+@njit(cache=True)
+def _integrate_rows(state0: np.ndarray, controls: np.ndarray, bike: _Bicycle) -> np.ndarray:
+    """``_bicycle_step`` T times per row: states (R, T+1, 7) from state0 (R, 7) and controls (R, T, 2)."""
+    rows, n_steps = controls.shape[:2]
+    out = np.empty((rows, n_steps + 1, STATE_DIM))
+    for r in range(rows):
+        out[r, 0] = state0[r]
+        for t in range(n_steps):
+            _bicycle_step(out[r, t], controls[r, t, ACCEL_CMD], controls[r, t, STEER_RATE_CMD], out[r, t + 1], bike)
+    return out
+
+
 def _integrate_sequential(
     state0: np.ndarray, controls: np.ndarray, params: VehicleParams, dt: float, lags: bool, allow_reverse: bool
 ) -> np.ndarray:
-    """Step-by-step Euler integration with speed / steering saturation: (..., T+1, 7).
-
-    The acceleration lag restarts every step from the stored (applied) acceleration, so a speed
-    held at 0 also resets the filter state - which a filter run over the whole sequence would not.
-    """
-    n_steps = controls.shape[-2]
-    alpha = dt / (dt + params.accel_time_constant) if lags else 1.0
-    beta = dt / (dt + params.steering_time_constant) if lags else 1.0
-    out = np.empty(state0.shape[:-1] + (n_steps + 1, STATE_DIM))
-    out[..., 0, :] = state0
-    s = np.array(state0, dtype=float)
-    for t in range(n_steps):
-        x, y, h, v, a_prev, d, _ = (s[..., i] for i in range(STATE_DIM))
-        a = a_prev + alpha * (controls[..., t, ACCEL_CMD] - a_prev)
-        v_next = v + a * dt
-        if not allow_reverse:
-            v_next = np.maximum(v_next, 0.0)
-            a = (v_next - v) / dt
-        d_next = np.clip(d + beta * controls[..., t, STEER_RATE_CMD] * dt, -params.max_steering_angle,
-                         params.max_steering_angle)
-        nxt = np.empty_like(s)
-        nxt[..., 0] = x + v * np.cos(h) * dt
-        nxt[..., 1] = y + v * np.sin(h) * dt
-        nxt[..., 2] = wrap_angle(h + v * np.tan(d) / params.wheel_base * dt)
-        nxt[..., 3] = v_next
-        nxt[..., 4] = a
-        nxt[..., 5] = d_next
-        nxt[..., 6] = v_next * np.tan(d_next) / params.wheel_base
-        out[..., t + 1, :] = nxt
-        s = nxt
-    return out
+    """Step-by-step integration with speed / steering saturation: states (..., T+1, 7) from state0 (..., 7)
+    and controls (..., T, 2) with the same batch axes."""
+    batch, n_steps = state0.shape[:-1], controls.shape[-2]
+    rows = state0.reshape(-1, STATE_DIM)
+    out = _integrate_rows(_kernel_array(rows), _kernel_array(controls.reshape(len(rows), n_steps, 2)),
+                          _bicycle(params, dt, lags, allow_reverse))
+    return out.reshape(batch + (n_steps + 1, STATE_DIM))
