@@ -1,15 +1,18 @@
 """The PDM score, discrete and continuous, on constructed synthetic scenes (REFERENCE §1, paper Sec. III-C)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.signal import savgol_filter
 
 from interact.core.dynamics import StateIndex, rollout, state_from_ego
-from interact.core.geometry import box_overlap_depth, segment_intersects_box
+from interact.core.geometry import box_corners, box_overlap_depth, segment_intersects_box
 from interact.core.roadmap import Lane, RoadMap
 from interact.core.timing import DT
 from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
 from interact.planning import score as score_module
+from interact.planning import score_kernels
 from interact.planning.score import ScoreConfig, build_context, score_continuous, score_discrete
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 from interact.scenes.synthetic import (
@@ -373,8 +376,7 @@ def _reference_discrete(states, ctx):
     d = veh.rear_axle_to_center
     center = states[..., :2] + d * np.stack([np.cos(states[..., 2]), np.sin(states[..., 2])], -1)
     multiple, off_road = score_module._area_flags(ctx, center, states[..., 2])
-    cell, inside = score_module._cells(ctx, states[..., :2])
-    junction = ctx.junction[score_module._lanes(ctx, cell, inside)].any(-1)
+    junction = ctx.junction[ctx.road.lanes_at(states[..., :2])].any(-1)
     no_collision, ttc = np.ones((num_anchors, num_samples)), np.ones((num_anchors, num_samples))
     cos150, cos30 = np.cos(np.deg2rad(150.0)), np.cos(np.deg2rad(30.0))
     kp = lambda k: k if ctx.num_anchors > 1 else 0  # noqa: E731
@@ -474,3 +476,155 @@ def test_broad_phases_are_conservative():
                                   score_module._collisions(ego, ctx, tidx, every, False))
     terms = score_continuous(states, ctx, 40.0)
     assert (terms.ttc < 1.0).any() and (terms.no_collision < 1.0).any()
+
+
+# ---------------------------------------------------------------------------------------------- compiled kernels
+def integrate(state0, accel, yaw_rate):
+    """Unicycle states (..., T+1, 7) from ``state0`` under acceleration / yaw-rate profiles (..., T), explicit
+    Euler at DT (independent of ``interact.core.dynamics``, so recorded scores stay valid when it changes)."""
+    states = np.zeros(accel.shape[:-1] + (accel.shape[-1] + 1, 7))
+    states[..., 0, :] = state0
+    for t in range(accel.shape[-1]):
+        prev, nxt = states[..., t, :], states[..., t + 1, :]
+        speed, heading = prev[..., StateIndex.SPEED], prev[..., StateIndex.HEADING]
+        nxt[..., StateIndex.X] = prev[..., StateIndex.X] + speed * np.cos(heading) * DT
+        nxt[..., StateIndex.Y] = prev[..., StateIndex.Y] + speed * np.sin(heading) * DT
+        nxt[..., StateIndex.HEADING] = heading + yaw_rate[..., t] * DT
+        nxt[..., StateIndex.SPEED] = speed + accel[..., t] * DT
+        nxt[..., StateIndex.ACCEL] = accel[..., t]
+        nxt[..., StateIndex.YAW_RATE] = yaw_rate[..., t]
+    return states
+
+
+INF = np.inf
+# Scored by the numpy implementation that the compiled kernels replaced (K = 2 x S = 2 candidates below):
+# a lane change with a TTC violation, a faster one into traffic, full throttle into the lead, a drift off the road.
+RECORDED = {
+    "discrete": {
+        "no_collision": [1.0, 0.0, 0.0, 1.0],
+        "drivable_area": [1.0, 1.0, 1.0, 0.0],
+        "driving_direction": [1.0, 1.0, 1.0, 1.0],
+        "progress": [0.9885581044100438, 0.0, 0.0, 0.0],
+        "ttc": [0.0, 0.0, 0.0, 1.0],
+        "comfort": [1.0, 1.0, 0.0, 1.0],
+        "speed_limit": [1.0, 1.0, 0.41143497757847536, 1.0],
+        "total": [0.6839244076281387, 0.0, 0.0, 0.0],
+        "progress_m": [39.54232417640175, 47.27138442374397, 59.499999999999986, 36.07278199366377],
+        "time_to_collision_s": [INF, 2.3000000000000003, 3.9000000000000004, INF],
+    },
+    "continuous": {
+        "no_collision": [1.0, 0.42470137106920186, 0.0014300337178384049, 1.0],
+        "drivable_area": [1.0, 1.0, 1.0, 0.276437543697365],
+        "driving_direction": [1.0, 1.0, 1.0, 1.0],
+        "progress": [1.0, 1.0, 1.0, 0.8733220320488494],
+        "ttc": [0.23645403758778671, 0.6063555980725723, 0.0, 1.0],
+        "comfort": [1.0, 1.0, 0.6599755471667487, 1.0],
+        "speed_limit": [1.0, 1.0, 0.41143497757847536, 1.0],
+        "total": [0.7613918867461833, 0.3724572094403598, 0.0007119504201579911, 0.26549424797830573],
+        "progress_m": [39.54232417640175, 47.27138442374397, 59.499999999999986, 36.07278199366377],
+        "time_to_collision_s": [INF, 2.3000000000000003, 3.9000000000000004, INF],
+    },
+}
+
+
+def test_scores_match_the_recorded_numpy_implementation():
+    scene = load_reference_scene()
+    t = np.arange(HORIZON) * DT
+    lane_change = 0.3 * np.sin(2.0 * np.pi * t / 3.0) * (t < 3.0)  # [rad/s], left and straight again in 3 s
+    accel = np.array([0.0, 1.0, 2.5, -0.5])[:, None] * np.ones(HORIZON)
+    yaw_rate = np.stack([lane_change, lane_change, np.zeros(HORIZON), -0.05 * np.sin(2.0 * np.pi * t / 4.0)])
+    states = integrate(state_from_ego(scene.ego), accel, yaw_rate).reshape(2, 2, HORIZON + 1, 7)
+    ctx = build_context(scene, ConstantVelocityPredictor().predict(scene, states[:, 0], 50))
+    for form, score in (("discrete", score_discrete), ("continuous", score_continuous)):
+        terms = score(states, ctx, 40.0)
+        # float noise only (the discrete form is exact on the machine that recorded it)
+        tolerance = dict(rtol=1e-12, atol=0.0) if form == "discrete" else dict(rtol=1e-9, atol=1e-12)
+        for name, want in RECORDED[form].items():
+            np.testing.assert_allclose(getattr(terms, name).ravel(), want, err_msg=f"{form} {name}", **tolerance)
+
+
+def test_compiled_box_tests_match_the_geometry_module():
+    rng = np.random.default_rng(4)
+    n = 3000
+    center_a, center_b = rng.uniform(-4.0, 4.0, (2, n, 2))
+    heading_a, heading_b = rng.uniform(-np.pi, np.pi, (2, n))
+    heading_b[: n // 4] = 0.0  # axis-aligned boxes: segments parallel to a slab below
+    length_a, length_b = rng.uniform(0.5, 5.0, (2, n))
+    width_a, width_b = rng.uniform(0.5, 2.5, (2, n))
+    depth = box_overlap_depth(center_a, heading_a, length_a, width_a, center_b, heading_b, length_b, width_b)
+    cos_a, sin_a, cos_b, sin_b = np.cos(heading_a), np.sin(heading_a), np.cos(heading_b), np.sin(heading_b)
+    compiled = [score_kernels.overlap_depth(*center_a[i], cos_a[i], sin_a[i], 0.5 * length_a[i], 0.5 * width_a[i],
+                                            *center_b[i], cos_b[i], sin_b[i], 0.5 * length_b[i], 0.5 * width_b[i])
+                for i in range(n)]
+    np.testing.assert_array_equal(compiled, depth)
+    assert (depth >= 0).any() and (depth < 0).any()
+
+    p0, p1 = center_a, center_a + rng.uniform(-3.0, 3.0, (n, 2))
+    p1[: n // 8, 1] = p0[: n // 8, 1]  # parallel to the x slab of the axis-aligned boxes
+    p1[n // 8 : n // 4, 0] = p0[n // 8 : n // 4, 0]  # parallel to the y slab
+    p1[-n // 8 :] = p0[-n // 8 :]  # degenerate: a point-in-box test
+    touches = segment_intersects_box(p0, p1, center_b, heading_b, length_b, width_b)
+    compiled = [score_kernels.segment_touches_box(*p0[i], *p1[i], *center_b[i], cos_b[i], sin_b[i], 0.5 * length_b[i],
+                                                  0.5 * width_b[i]) for i in range(n)]
+    np.testing.assert_array_equal(compiled, touches)
+    for part in (slice(0, n // 4), slice(-n // 8, None), slice(None)):
+        assert touches[part].any() and not touches[part].all()
+    # touching counts: segments ending on the edge / corner of the box [-1, 3] x [1, 3] (exact in binary)
+    for x0, y0, x1, y1 in ((3.0, 2.0, 4.0, 2.0), (3.0, 3.0, 4.0, 4.0), (0.0, 3.0, 0.0, 5.0), (3.0, 3.0, 3.0, 3.0)):
+        assert segment_intersects_box(np.array([x0, y0]), np.array([x1, y1]), np.array([1.0, 2.0]), 0.0, 4.0, 2.0)
+        assert score_kernels.segment_touches_box(x0, y0, x1, y1, 1.0, 2.0, 1.0, 0.0, 2.0, 1.0)
+
+
+def _area_flags_reference(ctx, center, heading):
+    """MULTIPLE_LANES / NON_DRIVABLE from the map's own look-ups of the four corners, as sets of polygons."""
+    corners = box_corners(center, heading, ctx.vehicle.length, ctx.vehicle.width)  # (N, 4, 2)
+    polygons = ctx.road.lanes_at(corners).astype(int)  # (N, 4 corners, 4 slots)
+    drivable = ctx.road.is_drivable(corners)
+    extra = len(ctx.on_route) - 1  # the drivable area outside the lanes, one more polygon
+    polygons[..., 0] = np.where((polygons[..., 0] < 0) & drivable, extra, polygons[..., 0])
+    multiple = []
+    for box in polygons:
+        held = {p for p in box.ravel() if p >= 0}
+        holds_all = any(all(p in corner for corner in box) for p in box[0] if p >= 0)
+        multiple.append(len(held) > 1 and not holds_all)
+    return np.array(multiple), ~drivable.all(axis=-1)
+
+
+def test_area_flags_match_the_corner_lookups():
+    scene = scene_with(spec=RoadSpec(num_lanes=3, length=300.0, speed_limit=15.0))  # lanes joined every 50 m
+    parking = np.array([[40.0, -1.75], [90.0, -1.75], [90.0, -7.0], [40.0, -7.0]])  # beside lane 0, in no lane
+    scene = dataclasses.replace(scene, map=dataclasses.replace(scene.map, areas=(parking,)))
+    ctx = context(scene, straight(10.0))
+    rng = np.random.default_rng(6)
+    center = np.stack([rng.uniform(30.0, 110.0, 4000), rng.uniform(-9.0, 11.0, 4000)], axis=-1)
+    heading = rng.uniform(-0.6, 0.6, 4000)
+    multiple, off_road = score_module._area_flags(ctx, center, heading)
+    want_multiple, want_off_road = _area_flags_reference(ctx, center, heading)
+    np.testing.assert_array_equal(multiple, want_multiple)
+    np.testing.assert_array_equal(off_road, want_off_road)
+    assert multiple.any() and not multiple.all() and off_road.any() and not off_road.all()
+    in_parking = (center[:, 0] > 45.0) & (center[:, 0] < 85.0) & (center[:, 1] < -4.0) & (center[:, 1] > -5.0)
+    assert in_parking.any() and not off_road[in_parking & (np.abs(heading) < 0.2)].any()
+
+
+def test_offroad_excursion_is_the_deepest_corner_everywhere():
+    """The compiled term interpolates only the corners near the boundary: it must equal the bilinear signed
+    distance of every corner, maximised, also where the raster's boundary turns corners (a bend)."""
+    spec = RoadSpec(num_lanes=3, length=300.0, radius=60.0)  # lanes about the centre (0, 60) [m]
+    ctx = context(make_scene(spec, ego_lane=1, ego_s=EGO_S), straight(10.0))
+    rng = np.random.default_rng(8)
+    shape = (2, 300, 5)
+    angle = rng.uniform(0.0, 300.0 / 60.0, shape[:-1])[..., None] + rng.normal(0.0, 0.005, shape)
+    radius = rng.uniform(60.0 - 2.5 * 3.5 - 3.0, 60.0 + 0.5 * 3.5 + 3.0, shape[:-1])[..., None]
+    radius[:, :20] = 75.0  # beyond the raster's 5 m margin around the road: the distance outside is added
+    states = np.zeros(shape + (7,))
+    states[..., StateIndex.X] = radius * np.sin(angle)
+    states[..., StateIndex.Y] = 60.0 - radius * np.cos(angle)
+    states[..., StateIndex.HEADING] = angle + rng.uniform(-0.8, 0.8, shape[:-1])[..., None]
+    ego = score_module._ego(states, ctx)
+    corners = box_corners(ego.center, ego.heading, ctx.vehicle.length, ctx.vehicle.width)
+    deepest = np.maximum(ctx.road.signed_distance(corners).max(axis=(-2, -1)), 0.0)
+    excursion = score_module._offroad_excursion(ego, ctx)
+    np.testing.assert_array_equal(excursion, deepest)
+    assert (excursion == 0.0).any() and ((excursion > 0.0) & (excursion < 0.1)).any()
+    assert not ctx.road.raster.grid.cell_of(corners[:, :20])[2].all()  # corners beyond the raster

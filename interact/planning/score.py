@@ -76,11 +76,13 @@ stand still.
 Cost: everything candidate-independent is precomputed by ``build_context``; the pair terms run a broad
 phase per (anchor, step, agent) against the whole cloud of S samples, then exact tests only on the
 surviving (sample, agent) pairs; lane membership, drivable area, signed distance and speed limit are
-raster look-ups.
+raster look-ups. These loops over the (K, S, T+1) batch are compiled numba kernels (``score_kernels``);
+numpy keeps the filters, the reductions over steps and the aggregation.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from functools import lru_cache
 
@@ -89,9 +91,10 @@ from scipy.signal import savgol_filter
 from scipy.spatial import cKDTree
 
 from interact.core.dynamics import StateIndex
-from interact.core.geometry import box_corners, box_overlap_depth, interpolate_polyline, segment_intersects_box
+from interact.core.geometry import box_overlap_depth, interpolate_polyline
 from interact.core.roadmap import LaneKind, RoadMap
 from interact.core.types import AgentType, Scene, VehicleParams
+from interact.planning import score_kernels as kernels
 from interact.prediction.base import Prediction
 
 
@@ -315,7 +318,8 @@ def build_context(scene: Scene, prediction: Prediction, config: ScoreConfig = Sc
         np.stack(now, axis=-1), agents.heading[:, -1], agents.length, agents.width,
     )
     ignored = agents.valid[:, -1] & (overlap_now >= 0.0)
-    velocity = np.ascontiguousarray(np.moveaxis(prediction.velocity, 2, 1), dtype=float)
+    # writable C copies (a prediction may hold broadcast views): the kernels compile for exactly these types
+    velocity = np.array(np.moveaxis(prediction.velocity, 2, 1), dtype=float, order="C")
     return ScoringContext(
         config=config,
         vehicle=vehicle,
@@ -334,11 +338,11 @@ def build_context(scene: Scene, prediction: Prediction, config: ScoreConfig = Sc
         agent_static=static,
         agent_floor=np.where(static, config.static_collision_score, 0.0),
         ignored=ignored,
-        agent_xy=np.ascontiguousarray(np.moveaxis(prediction.xy, 2, 1), dtype=float),
-        agent_heading=np.ascontiguousarray(np.moveaxis(prediction.heading, 2, 1), dtype=float),
+        agent_xy=np.array(np.moveaxis(prediction.xy, 2, 1), dtype=float, order="C"),
+        agent_heading=np.array(np.moveaxis(prediction.heading, 2, 1), dtype=float, order="C"),
         agent_velocity=velocity,
         agent_speed=np.hypot(velocity[..., 0], velocity[..., 1]),
-        active=np.moveaxis(prediction.valid, 2, 1) & ~ignored,
+        active=np.array(np.moveaxis(prediction.valid, 2, 1) & ~ignored, order="C"),
     )
 
 
@@ -353,9 +357,8 @@ def score_discrete(
     """
     ego = _ego(states, ctx)
     cfg = ctx.config
-    cell, inside = _cells(ctx, ego.center)
     multiple, off_road = _area_flags(ctx, ego.center, ego.heading)
-    oncoming = _oncoming(ctx, cell, inside)
+    oncoming = ~_lane_flags(ctx, ego.center, ctx.on_route)
 
     tidx = _time_index(ctx, ego.speed.shape[-1], np.zeros(1, dtype=int))[:, 0]
     triples = _broad_phase(ctx, ego.center, tidx, 0.0)
@@ -372,13 +375,12 @@ def score_discrete(
     progress_m = np.maximum(s[..., 1] - s[..., 0], 0.0)
     progress = _normalised_progress(progress_m * gate, gate, progress_norm, cfg.progress_distance_threshold)
 
-    rear_cell, rear_inside = _cells(ctx, states[..., :2])
-    in_junction = ctx.junction[_lanes(ctx, rear_cell, rear_inside)].any(axis=-1)
+    in_junction = _lane_flags(ctx, states[..., :2], ctx.junction)
     ttc = _ttc_discrete(ego, ctx, multiple | off_road | in_junction)
 
-    signals, lo, hi = _comfort_signals(states, ctx, rounded=True)
-    comfortable = ((signals > lo) & (signals < hi)).all(axis=(0, -1))
-    speed = _speed_limit(ego, ctx, cell, inside)
+    low, high, lo, hi = _comfort_extremes(states, ctx, rounded=True)
+    comfortable = ((low > lo) & (high < hi)).all(axis=0)
+    speed = _speed_limit(ego, ctx)
     return _aggregate(ctx, no_collision, drivable, direction, progress, ttc, comfortable.astype(float), speed,
                       progress_m, time_to_collision)
 
@@ -393,14 +395,13 @@ def score_continuous(states: np.ndarray, ctx: ScoringContext, progress_norm: flo
     norm = _norm_array(progress_norm, ego.speed.shape[0])
     if norm is None or not (norm > 0).all():
         raise ValueError(f"score_continuous needs a positive progress_norm, got {progress_norm}")
-    cell, inside = _cells(ctx, ego.center)
 
     tidx = _time_index(ctx, ego.speed.shape[-1], np.zeros(1, dtype=int))[:, 0]
     collision_triples, ttc_triples = _pair_candidates(ego, ctx, tidx)
     no_collision, time_to_collision = _collisions(ego, ctx, tidx, collision_triples, graded=True)
     excursion = _offroad_excursion(ego, ctx)
     drivable = np.exp(-((excursion / cfg.offroad_scale) ** 2))
-    stretch = _oncoming_stretch(ego.step, _oncoming(ctx, cell, inside))
+    stretch = _oncoming_stretch(ego.step, ~_lane_flags(ctx, ego.center, ctx.on_route))
     direction = np.maximum(1.0 - stretch / cfg.driving_direction_violation_m, 0.0)
 
     s, d = _route_coordinates(ctx, ego.center[:, :, [0, -1]])
@@ -409,10 +410,12 @@ def score_continuous(states: np.ndarray, ctx: ScoringContext, progress_norm: flo
     progress = np.minimum(np.maximum(pulled / norm, cfg.progress_min), 1.0)
 
     ttc = _ttc_continuous(ego, ctx, tidx, ttc_triples)
-    signals, lo, hi = _comfort_signals(states, ctx, rounded=False)
-    excess = np.maximum(signals - hi, 0.0) / np.abs(hi) + np.maximum(lo - signals, 0.0) / np.abs(lo)
-    comfort = np.exp(-excess.max(axis=-1).sum(axis=0) / cfg.comfort_scale)
-    speed = _speed_limit(ego, ctx, cell, inside)
+    # max_t e_i(t) of the hinge excess: with lo < hi only one hinge is open at a time and both are monotone,
+    # so it is the larger hinge of the extremes of signal i (the same floating-point value)
+    low, high, lo, hi = _comfort_extremes(states, ctx, rounded=False)
+    excess = np.maximum(np.maximum(high - hi, 0.0) / np.abs(hi), np.maximum(lo - low, 0.0) / np.abs(lo))
+    comfort = np.exp(-excess.sum(axis=0) / cfg.comfort_scale)
+    speed = _speed_limit(ego, ctx)
     return _aggregate(ctx, no_collision, drivable, direction, progress, ttc, comfort, speed, progress_m,
                       time_to_collision)
 
@@ -434,6 +437,11 @@ class _Ego:
     """Centre displacement [m] since the previous step, 0 at t = 0."""
     kp: np.ndarray
 
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The kernels' ``ego`` argument (``score_kernels``)."""
+        return self.center, self.x, self.y, self.cos, self.sin, self.speed
+
 
 def _ego(states: np.ndarray, ctx: ScoringContext) -> _Ego:
     states = np.asarray(states, dtype=float)
@@ -444,42 +452,42 @@ def _ego(states: np.ndarray, ctx: ScoringContext) -> _Ego:
         raise ValueError(f"prediction has {ctx.num_anchors} anchors, states {num_anchors}")
     if num_times < 4:
         raise ValueError(f"need at least 3 steps (T+1 >= 4) for the comfort filters, got T+1 = {num_times}")
-    # contiguous copies: the pair stages gather from them through flat views (``_take``)
-    heading = np.ascontiguousarray(states[..., StateIndex.HEADING])
-    cos, sin = np.cos(heading), np.sin(heading)
-    d = ctx.vehicle.rear_axle_to_center
-    x, y = np.ascontiguousarray(states[..., StateIndex.X]), np.ascontiguousarray(states[..., StateIndex.Y])
-    center = np.empty(heading.shape + (2,))
-    np.multiply(cos, d, out=center[..., 0])
-    center[..., 0] += x
-    np.multiply(sin, d, out=center[..., 1])
-    center[..., 1] += y
-    step = np.zeros(heading.shape)
-    step[..., 1:] = np.hypot(np.diff(center[..., 0], axis=-1), np.diff(center[..., 1], axis=-1))
-    kp = np.arange(num_anchors) if ctx.num_anchors == num_anchors else np.zeros(num_anchors, dtype=np.intp)
-    return _Ego(x, y, heading, cos, sin, np.abs(states[..., StateIndex.SPEED]), center, step, kp)
+    columns = (int(StateIndex.X), int(StateIndex.Y), int(StateIndex.HEADING), int(StateIndex.SPEED))
+    x, y, heading, cos, sin, speed, center, step = kernels.ego_states(np.ascontiguousarray(states), columns,
+                                                                      ctx.vehicle.rear_axle_to_center)
+    return _Ego(x, y, heading, cos, sin, speed, center, step, _prediction_rows(ctx, num_anchors))
 
 
-def _cells(ctx: ScoringContext, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flat raster cell index and in-raster mask of points (..., 2)."""
-    grid = ctx.road.raster.grid
-    row, col, inside = grid.cell_of(xy)
-    return row * grid.shape[1] + col, inside
+def _prediction_rows(ctx: ScoringContext, num_anchors: int) -> np.ndarray:
+    """(K,) the prediction row of each anchor: its own, or the single one of an ego-independent prediction."""
+    return np.arange(num_anchors) if ctx.num_anchors == num_anchors else np.zeros(num_anchors, dtype=np.intp)
 
 
-def _lanes(ctx: ScoringContext, cell: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """Lane indices (..., 4) of the lanes holding each cell, -1 for none."""
-    slots = ctx.road.raster.lane_slots.reshape(-1, ctx.road.raster.lane_slots.shape[-1])[cell]
-    return np.where(inside[..., None], slots, -1)
+def _agents(ctx: ScoringContext) -> tuple[np.ndarray, ...]:
+    """The kernels' ``agents`` argument (``score_kernels``)."""
+    return (ctx.agent_xy, ctx.agent_heading, ctx.agent_velocity, ctx.agent_speed, ctx.active, ctx.agent_length,
+            ctx.agent_width, ctx.agent_radius, ctx.agent_static, ctx.agent_floor)
 
 
-def _oncoming(ctx: ScoringContext, cell: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """ONCOMING_TRAFFIC: the centre lies in no on-route lane (an empty slot, -1, reads the "no lane" entry)."""
-    on = ctx.on_route[ctx.road.raster.lane_slots.reshape(-1, ctx.road.raster.lane_slots.shape[-1])[cell]]
-    on_route = on[..., 0].copy()
-    for slot in range(1, on.shape[-1]):  # an OR over the few slots, cheaper than a reduction
-        on_route |= on[..., slot]
-    return ~(on_route & inside)
+def _raster(ctx: ScoringContext) -> tuple:
+    """The kernels' ``raster`` argument (``score_kernels``): grid, flat layers, and the index of the extra
+    polygon (the "no lane" entry of the lane tables)."""
+    raster = ctx.road.raster
+    grid = raster.grid
+    return ((float(grid.x0), float(grid.y0), float(grid.resolution), int(grid.shape[0]), int(grid.shape[1])),
+            raster.lane_slots.reshape(-1, raster.lane_slots.shape[-1]), raster.drivable.reshape(-1),
+            raster.sdf.reshape(-1), raster.speed_limit.reshape(-1), len(ctx.on_route) - 1)
+
+
+def _points(xy: np.ndarray) -> np.ndarray:
+    """Points (..., 2) as a contiguous (N, 2) array."""
+    return np.ascontiguousarray(xy, dtype=float).reshape(-1, 2)
+
+
+def _lane_flags(ctx: ScoringContext, xy: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Whether points (..., 2) lie in a lane l with ``table[l]`` (the (L+1,) lane tables: ``on_route``,
+    ``junction``); ONCOMING_TRAFFIC is the centre in no on-route lane."""
+    return kernels.lane_flags(_points(xy), table, _raster(ctx)).reshape(xy.shape[:-1])
 
 
 def _area_flags(ctx: ScoringContext, center: np.ndarray, heading: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -488,40 +496,28 @@ def _area_flags(ctx: ScoringContext, center: np.ndarray, heading: np.ndarray) ->
     A drivable corner in no lane lies in an extra area (junction interior, parking): all such corners
     count as one more polygon, PDM's car-park polygons.
     """
-    corners = box_corners(center, heading, ctx.vehicle.length, ctx.vehicle.width)  # (..., 4, 2)
-    cell, inside = _cells(ctx, corners)
-    slots = _lanes(ctx, cell, inside).astype(np.int32)  # (..., 4 corners, 4 slots); slots fill from 0
-    drivable = ctx.road.raster.drivable.reshape(-1)[cell] & inside
-    slots[..., 0] = np.where((slots[..., 0] < 0) & drivable, len(ctx.on_route) - 1, slots[..., 0])
-    ids = np.sort(slots.reshape(slots.shape[:-2] + (-1,)), axis=-1)
-    num_polygons = (ids[..., 0] >= 0) + ((ids[..., 1:] != ids[..., :-1]) & (ids[..., 1:] >= 0)).sum(axis=-1)
-    holds_all = slots[..., 0, :] >= 0  # a polygon of corner 0 that also holds corners 1-3
-    for j in range(1, 4):
-        holds_all &= (slots[..., 0, :, None] == slots[..., j, None, :]).any(axis=-1)
-    return (num_polygons > 1) & ~holds_all.any(axis=-1), ~drivable.all(axis=-1)
+    heading = np.asarray(heading, dtype=float)
+    flat = heading.reshape(-1)
+    multiple, off_road = kernels.area_flags(_points(center), np.cos(flat), np.sin(flat), 0.5 * ctx.vehicle.length,
+                                            0.5 * ctx.vehicle.width, _raster(ctx))
+    return multiple.reshape(heading.shape), off_road.reshape(heading.shape)
 
 
 def _oncoming_stretch(step: np.ndarray, oncoming: np.ndarray) -> np.ndarray:
-    """Longest distance [m] driven in one run of consecutive ONCOMING steps: (..., T+1) -> (...).
-
-    ``cum`` is non-decreasing, so its running max over the not-oncoming steps is its value at the
-    last one, the start of the current run.
-    """
-    cum = np.cumsum(np.where(oncoming, step, 0.0), axis=-1)
-    start = np.maximum.accumulate(np.where(oncoming, 0.0, cum), axis=-1)
-    return (cum - start).max(axis=-1)
+    """Longest distance [m] driven in one run of consecutive ONCOMING steps: (..., T+1) -> (...)."""
+    num_times = step.shape[-1]
+    stretch = kernels.oncoming_stretch(np.ascontiguousarray(step, dtype=float).reshape(-1, num_times),
+                                       np.ascontiguousarray(oncoming, dtype=bool).reshape(-1, num_times))
+    return stretch.reshape(step.shape[:-1])
 
 
 def _route_coordinates(ctx: ScoringContext, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Arc length (clamped to the route, like shapely's ``project``) and signed lateral offset [m]
     (left positive) of points (..., 2) on the route centreline, from the nearest resampled vertex."""
-    _, nearest = ctx.route_tree.query(xy.reshape(-1, 2))
-    nearest = nearest.reshape(xy.shape[:-1])
-    rel = xy - ctx.route_xy[nearest]
-    tangent = ctx.route_tangent[nearest]
-    s = ctx.route_s[nearest] + rel[..., 0] * tangent[..., 0] + rel[..., 1] * tangent[..., 1]
-    lateral = tangent[..., 0] * rel[..., 1] - tangent[..., 1] * rel[..., 0]
-    return np.clip(s, 0.0, ctx.route_s[-1]), lateral
+    points = _points(xy)
+    _, nearest = ctx.route_tree.query(points)
+    s, lateral = kernels.route_coordinates(points, nearest, ctx.route_xy, ctx.route_s, ctx.route_tangent)
+    return s.reshape(xy.shape[:-1]), lateral.reshape(xy.shape[:-1])
 
 
 def _norm_array(progress_norm: float | np.ndarray | None, num_anchors: int) -> np.ndarray | None:
@@ -554,29 +550,14 @@ def _time_index(ctx: ScoringContext, num_times: int, offsets: np.ndarray) -> np.
     return np.minimum((t // r) * r, ctx.horizon)
 
 
-def _rows(values: np.ndarray) -> np.ndarray:
-    """(K, S, N, ...) -> (K N, S, ...) contiguous: the S samples of (anchor k, slot n) in row k N + n, so
-    the pair stages gather whole rows."""
-    num_anchors, num_samples, num_slots = values.shape[:3]
-    moved = np.ascontiguousarray(np.swapaxes(values, 1, 2))
-    return moved.reshape((num_anchors * num_slots, num_samples) + values.shape[3:])
+def _ego_radius(ctx: ScoringContext) -> float:
+    """Half-diagonal of the ego box [m]."""
+    return 0.5 * float(np.hypot(ctx.vehicle.length, ctx.vehicle.width))
 
 
-def _take(values: np.ndarray, flat: np.ndarray) -> np.ndarray:
-    """``values`` (B0, B1, B2, ...) at flat indices into its three leading axes: ``np.take`` on a reshaped
-    view, several times faster than indexing the three axes with arrays."""
-    return values.reshape((-1,) + values.shape[3:]).take(flat, axis=0)
-
-
-def _unravel(flat: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
-    """``np.unravel_index`` of ``np.flatnonzero`` indices (several times faster than ``np.nonzero``)."""
-    return np.unravel_index(flat, shape)
-
-
-def _agent_index(ctx: ScoringContext, kp: np.ndarray, tidx: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """Flat index into the (Kp, F+1, A) agent arrays."""
-    _, num_steps, num_agents = ctx.active.shape
-    return (kp * num_steps + tidx) * num_agents + a
+def _triples(triples: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Pair candidates (anchor, step or slot, agent) as contiguous int arrays (``np.nonzero`` gives strided ones)."""
+    return tuple(np.ascontiguousarray(index, dtype=np.intp) for index in triples)
 
 
 def _broad_phase(ctx: ScoringContext, center: np.ndarray, tidx: np.ndarray,
@@ -588,49 +569,10 @@ def _broad_phase(ctx: ScoringContext, center: np.ndarray, tidx: np.ndarray,
     ``r_ego + r_agent + extra`` [m] of the box bounding the S sample centres of (k, n), so the
     per-sample work only touches agents near the whole sample cloud.
     """
-    agent_xy = _at_steps(ctx.agent_xy, tidx)  # (Kp, N, A, 2)
-    lo, hi = center.min(axis=1)[:, :, None], center.max(axis=1)[:, :, None]
-    gap = np.maximum(np.maximum(lo - agent_xy, agent_xy - hi), 0.0)
+    center = np.ascontiguousarray(center, dtype=float)
     reach = _ego_radius(ctx) + ctx.agent_radius + extra
-    near = (gap[..., 0] ** 2 + gap[..., 1] ** 2 <= reach**2) & _at_steps(ctx.active, tidx)
-    return _unravel(np.flatnonzero(near), near.shape)
-
-
-def _at_steps(values: np.ndarray, tidx: np.ndarray) -> np.ndarray:
-    """Agent arrays (Kp, F+1, A, ...) at prediction steps ``tidx`` (N,) -> (Kp, N, A, ...), which broadcast
-    against (K, N, A) as Kp is K or 1; a view when the steps are 0..N-1 (the common case)."""
-    num = len(tidx)
-    if num <= values.shape[1] and tidx[-1] == num - 1 and (np.diff(tidx) == 1).all():
-        return values[:, :num]
-    return values[:, tidx]
-
-
-def _ego_radius(ctx: ScoringContext) -> float:
-    """Half-diagonal of the ego box [m]."""
-    return 0.5 * float(np.hypot(ctx.vehicle.length, ctx.vehicle.width))
-
-
-def _overlaps(ctx: ScoringContext, center_rows: np.ndarray, heading_rows: np.ndarray,
-              rows: tuple[np.ndarray, np.ndarray], agent: np.ndarray, a: np.ndarray):
-    """The (triple i, sample s) pairs of broad-phase triples whose boxes intersect, and their SAT depth [m].
-
-    ``center_rows`` (R, S, 2) / ``heading_rows`` (R', S) ego boxes (``_rows``), ``rows`` the row of each
-    triple in them, ``agent`` its flat agent index (``_agent_index``) and ``a`` its agent. A circle test
-    (centre distance vs summed half-diagonals) precedes the exact SAT.
-    """
-    vehicle = ctx.vehicle
-    num_samples = center_rows.shape[1]
-    agent_xy = _take(ctx.agent_xy, agent)  # (n, 2)
-    rel = agent_xy[:, None] - center_rows.take(rows[0], axis=0)  # (n, S, 2)
-    reach = _ego_radius(ctx) + ctx.agent_radius[a]
-    i, s = np.divmod(np.flatnonzero(rel[..., 0] ** 2 + rel[..., 1] ** 2 <= (reach**2)[:, None]), num_samples)
-    depth = box_overlap_depth(
-        center_rows.reshape(-1, 2).take(rows[0][i] * num_samples + s, axis=0),
-        heading_rows.reshape(-1).take(rows[1][i] * num_samples + s), vehicle.length, vehicle.width,
-        agent_xy[i], _take(ctx.agent_heading, agent[i]), ctx.agent_length[a[i]], ctx.agent_width[a[i]],
-    )
-    hit = depth >= 0.0  # shapely "intersects": touching counts
-    return i[hit], s[hit], depth[hit]
+    return kernels.box_broad_phase(center, np.ascontiguousarray(tidx), _prediction_rows(ctx, center.shape[0]),
+                                   _agents(ctx), reach)
 
 
 def _collisions(ego: _Ego, ctx: ScoringContext, tidx: np.ndarray, triples: tuple[np.ndarray, ...],
@@ -639,158 +581,58 @@ def _collisions(ego: _Ego, ctx: ScoringContext, tidx: np.ndarray, triples: tuple
 
     ``triples`` (anchor, step, agent) from a broad phase, agents read at steps ``tidx`` (T+1,).
     Discrete: each counted collision scores the agent's floor (0 / 0.5); graded: floor + (1 - floor)
-    exp(-depth / σ_p). Classification, ignore rules and the first time are the same in both.
+    exp(-depth / σ_p). Classification, ignore rules and the first time are the same in both
+    (``score_kernels.collisions``).
     """
     cfg, vehicle = ctx.config, ctx.vehicle
-    num_anchors, num_samples, num_times = ego.speed.shape
-    num_agents = len(ctx.agent_radius)
-    score = np.ones(num_anchors * num_samples)
-    first = np.full(num_anchors * num_samples, np.inf)
-    k, t, a = triples
-    row = k * num_times + t
-    agent = _agent_index(ctx, ego.kp[k], tidx[t], a)
-    i, s, depth = _overlaps(ctx, _rows(ego.center), _rows(ego.heading), (row, row), agent, a)
-    if i.size:
-        k, t, a, agent = k[i], t[i], a[i], agent[i]
-        cand = k * num_samples + s
-        state = cand * num_times + t  # flat index into the (K, S, T+1) ego arrays
-        center, heading = _take(ego.center, state), _take(ego.heading, state)
-        forward = np.stack([_take(ego.cos, state), _take(ego.sin, state)], axis=-1)
-        agent_xy, agent_heading = _take(ctx.agent_xy, agent), _take(ctx.agent_heading, agent)
-        stopped_ego = _take(ego.speed, state) <= cfg.collision_stopped_speed
-        stopped_track = ctx.agent_static[a] | (_take(ctx.agent_speed, agent) <= cfg.collision_stopped_speed)
-        at_fault = ~stopped_ego & stopped_track
-        # nuPlan's order: the remaining (active) collisions are rear, front-bumper or lateral ones
-        active = np.flatnonzero(~stopped_ego & ~stopped_track)
-        rel = agent_xy[active] - np.stack([_take(ego.x, state[active]), _take(ego.y, state[active])], axis=-1)
-        along = rel[:, 0] * forward[active, 0] + rel[:, 1] * forward[active, 1]  # from the rear axle
-        active = active[along >= np.cos(np.deg2rad(cfg.agent_behind_deg)) * np.hypot(rel[:, 0], rel[:, 1])]
-        if active.size:
-            bumper = center[active] + 0.5 * vehicle.length * forward[active]
-            half_width = 0.5 * vehicle.width * np.stack([-forward[active, 1], forward[active, 0]], axis=-1)
-            front = segment_intersects_box(bumper + half_width, bumper - half_width, agent_xy[active],
-                                           agent_heading[active], ctx.agent_length[a[active]],
-                                           ctx.agent_width[a[active]])
-            at_fault[active] = front
-            lateral = active[~front]  # at fault only while between lanes or off the drivable area
-            if lateral.size:
-                multiple, off_road = _area_flags(ctx, center[lateral], heading[lateral])
-                at_fault[lateral] = multiple | off_road
-
-        key = cand * num_agents + a
-        # a track is ignored by a candidate after its first not-at-fault collision with it
-        cleared = np.full(num_anchors * num_samples * num_agents, num_times)
-        np.minimum.at(cleared, key[~at_fault], t[~at_fault])
-        counted = at_fault & (t < cleared[key])
-        floor = ctx.agent_floor[a]
-        value = floor + (1.0 - floor) * np.exp(-depth / cfg.collision_depth_scale) if graded else floor
-        np.minimum.at(score, cand[counted], value[counted])
-        np.minimum.at(first, cand[counted], t[counted] * ctx.dt)
-    shape = (num_anchors, num_samples)
+    score, first = kernels.collisions(
+        _triples(triples), np.ascontiguousarray(tidx), ego.kp, ego.arrays, _agents(ctx), _raster(ctx), vehicle.length,
+        vehicle.width, cfg.collision_stopped_speed, math.cos(math.radians(cfg.agent_behind_deg)), graded,
+        cfg.collision_depth_scale, ctx.dt,
+    )
+    shape = ego.speed.shape[:2]
     return score.reshape(shape), first.reshape(shape)
 
 
 def _ttc_discrete(ego: _Ego, ctx: ScoringContext, exposed: np.ndarray) -> np.ndarray:
-    """PDM's binary TTC (K, S); ``exposed`` (K, S, T+1) = MULTIPLE_LANES | NON_DRIVABLE | in a junction."""
-    cfg = ctx.config
+    """PDM's binary TTC (K, S); ``exposed`` (K, S, T+1) = MULTIPLE_LANES | NON_DRIVABLE | in a junction.
+
+    Slot n = t J + j is the ego box of step t moved ahead at constant velocity by ``ttc_offsets_steps[j]``,
+    which orders the touches like PDM's loops (``score_kernels.ttc_discrete``).
+    """
+    cfg, vehicle = ctx.config, ctx.vehicle
     num_anchors, num_samples, num_times = ego.speed.shape
-    num_agents = len(ctx.agent_radius)
     offsets = np.asarray(cfg.ttc_offsets_steps)
-    num_offsets = len(offsets)
-    num_slots = num_times * num_offsets
-    ttc = np.ones(num_anchors * num_samples)
-    # ego box centres moved ahead at constant velocity; slot n = t J + j orders hits like PDM's loops
     forward = np.stack([ego.cos, ego.sin], axis=-1)
     shift = ego.speed[..., None] * (offsets * ctx.dt)  # (K, S, T+1, J)
     center = (ego.center[..., None, :] + shift[..., None] * forward[..., None, :]).reshape(
-        num_anchors, num_samples, num_slots, 2)
+        num_anchors, num_samples, num_times * len(offsets), 2)
     tidx = _time_index(ctx, num_times, offsets).reshape(-1)
-    k, n, a = _broad_phase(ctx, center, tidx, 0.0)
-    t = n // num_offsets
-    agent = _agent_index(ctx, ego.kp[k], tidx[n], a)
-    i, s, _ = _overlaps(ctx, _rows(center), _rows(ego.heading), (k * num_slots + n, k * num_times + t), agent, a)
-    cand = k[i] * num_samples + s
-    n, a, agent = n[i], a[i], agent[i]
-    state = cand * num_times + t[i]
-    moving = _take(ego.speed, state) >= cfg.ttc_stopped_speed
-    cand, n, a, agent, state = cand[moving], n[moving], a[moving], agent[moving], state[moving]
-    rel = _take(ctx.agent_xy, agent) - np.stack([_take(ego.x, state), _take(ego.y, state)], axis=-1)
-    along = rel[:, 0] * _take(ego.cos, state) + rel[:, 1] * _take(ego.sin, state)
-    dist = np.hypot(rel[:, 0], rel[:, 1])
-    ahead = along > np.cos(np.deg2rad(cfg.agent_ahead_deg)) * dist
-    behind = along < np.cos(np.deg2rad(cfg.agent_behind_deg)) * dist
-    counts = ahead | (_take(exposed, state) & ~behind)
-    key = cand * num_agents + a
-    # a track of a hit that does not count is ignored by that candidate from then on
-    cleared = np.full(num_anchors * num_samples * num_agents, num_slots)
-    np.minimum.at(cleared, key[~counts], n[~counts])
-    ttc[cand[counts & (n < cleared[key])]] = 0.0
+    triples = _broad_phase(ctx, center, tidx, 0.0)
+    ttc = kernels.ttc_discrete(
+        triples, tidx, len(offsets), ego.kp, center, ego.arrays, exposed, _agents(ctx), vehicle.length, vehicle.width,
+        cfg.ttc_stopped_speed, math.cos(math.radians(cfg.agent_ahead_deg)),
+        math.cos(math.radians(cfg.agent_behind_deg)),
+    )
     return ttc.reshape(num_anchors, num_samples)
 
 
 def _ttc_continuous(ego: _Ego, ctx: ScoringContext, tidx: np.ndarray, triples: tuple[np.ndarray, ...]) -> np.ndarray:
     """Continuous TTC (K, S): the worst pair term over steps and agents (module docstring), over the
-    broad-phase ``triples`` (anchor, step, agent) with agents read at steps ``tidx``."""
+    broad-phase ``triples`` (anchor, step, agent) with agents read at steps ``tidx``
+    (``score_kernels.ttc_continuous``)."""
     cfg, vehicle = ctx.config, ctx.vehicle
-    num_anchors, num_samples, num_times = ego.speed.shape
-    ttc = np.ones(num_anchors * num_samples)
-    k, t, a = triples
-    strided = t % cfg.ttc_step_stride == 0
-    k, t, a = k[strided], t[strided], a[strided]
-    row = k * num_times + t
-    agent = _agent_index(ctx, ego.kp[k], tidx[t], a)
-    # The corridor test per sample, bounding the agent by its half-diagonal, on the (n, S) pairs, the largest
-    # arrays of the score: float32 coordinates relative to the first ego centre (exact to 1e-4 m over a
-    # few km), the agent centre in each sample's box frame as x = c_a . e - c . e, y = c_a x e - c x e.
-    origin = ego.center[0, 0, 0]
-    cx, cy = ego.center[..., 0] - origin[0], ego.center[..., 1] - origin[1]
-    cos = _rows(ego.cos.astype(np.float32)).take(row, axis=0)  # (n, S)
-    sin = _rows(ego.sin.astype(np.float32)).take(row, axis=0)
-    agent_xy = (_take(ctx.agent_xy, agent) - origin).astype(np.float32)
-    agent_x, agent_y = agent_xy[:, :1], agent_xy[:, 1:]
-    x = _rows((cx * ego.cos + cy * ego.sin).astype(np.float32)).take(row, axis=0)
-    np.subtract(agent_x * cos, x, out=x)
-    x += agent_y * sin
-    y = _rows((cy * ego.cos - cx * ego.sin).astype(np.float32)).take(row, axis=0)
-    np.subtract(agent_y * cos, y, out=y)
-    y -= agent_x * sin
-    # (a millimetre of slack for float32; the survivors are re-evaluated in float64)
-    lateral_reach = 0.5 * vehicle.width + ctx.agent_radius[a][:, None] + cfg.ttc_lateral_margin + 1e-3
-    keep = np.abs(y) < lateral_reach.astype(np.float32)
-    keep &= x > -1e-3
-    i, s = np.divmod(np.flatnonzero(keep), num_samples)
-
-    # the full term on the surviving pairs, in float64
-    cand, a, agent = k[i] * num_samples + s, a[i], agent[i]
-    state = cand * num_times + t[i]
-    cos, sin = _take(ego.cos, state), _take(ego.sin, state)
-    rel = _take(ctx.agent_xy, agent) - _take(ego.center, state)
-    x = rel[:, 0] * cos + rel[:, 1] * sin
-    y = rel[:, 1] * cos - rel[:, 0] * sin
-    agent_heading = _take(ctx.agent_heading, agent)
-    cos_a, sin_a = np.cos(agent_heading), np.sin(agent_heading)
-    cos_rel = np.abs(cos * cos_a + sin * sin_a)
-    sin_rel = np.abs(sin * cos_a - cos * sin_a)
-    half_length, half_width = 0.5 * ctx.agent_length[a], 0.5 * ctx.agent_width[a]
-    extent_lon = half_length * cos_rel + half_width * sin_rel  # agent's half extent along / across the ego
-    extent_lat = half_length * sin_rel + half_width * cos_rel
-    gap = x - 0.5 * vehicle.length - extent_lon
-    clearance = np.abs(y) - 0.5 * vehicle.width - extent_lat
-    corridor = np.minimum(np.maximum(1.0 - clearance / cfg.ttc_lateral_margin, 0.0), 1.0)
-    ahead = np.minimum(np.maximum(x / (0.5 * vehicle.length + extent_lon), 0.0), 1.0)
-    velocity = _take(ctx.agent_velocity, agent)
-    closing = _take(ego.speed, state) - (velocity[:, 0] * cos + velocity[:, 1] * sin)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tau = np.where(closing > 0.0, np.maximum(gap, 0.0) / closing, np.inf)
-    u = np.minimum(np.maximum((tau - cfg.ttc_time_lo) / (cfg.ttc_time_hi - cfg.ttc_time_lo), 0.0), 1.0)
-    value = 1.0 - ahead * corridor * (1.0 - u * u * (3.0 - 2.0 * u))
-    np.minimum.at(ttc, cand, value)
-    return ttc.reshape(num_anchors, num_samples)
+    ttc = kernels.ttc_continuous(
+        _triples(triples), np.ascontiguousarray(tidx), ego.kp, ego.arrays, _agents(ctx), vehicle.length, vehicle.width,
+        cfg.ttc_lateral_margin, cfg.ttc_time_lo, cfg.ttc_time_hi, cfg.ttc_step_stride,
+    )
+    return ttc.reshape(ego.speed.shape[:2])
 
 
 def _pair_candidates(ego: _Ego, ctx: ScoringContext, tidx: np.ndarray) -> tuple[tuple[np.ndarray, ...], ...]:
     """Broad phase of the continuous form: triples (anchor k, step t, agent a) for the collision and for
-    the TTC term, each a superset of those that can matter for some sample of anchor k.
+    the TTC term (at its steps, t = 0 mod ``ttc_step_stride``), each a superset of those that can matter
+    for some sample of anchor k (``score_kernels.pair_candidates``).
 
     Against the mean pose of the samples (centre c̄, unit direction ē) with their spread R = max |c - c̄|
     and chord χ = max |e - ē|, a sample sees the agent at x, y within ε = R + |c_a - c̄| χ of the mean
@@ -799,82 +641,43 @@ def _pair_candidates(ego: _Ego, ctx: ScoringContext, tidx: np.ndarray) -> tuple[
     corridor (clearance < m_lat) and closer than the gap closed in τ_hi.
     """
     cfg, vehicle = ctx.config, ctx.vehicle
-    mean = ego.center.mean(axis=1)  # (K, T+1, 2)
-    offset = ego.center - mean[:, None]
-    spread = np.sqrt((offset[..., 0] ** 2 + offset[..., 1] ** 2).max(axis=1))[..., None]
-    ex, ey = ego.cos.mean(axis=1), ego.sin.mean(axis=1)
-    norm = np.maximum(np.hypot(ex, ey), 1e-9)
-    ex, ey = ex / norm, ey / norm
-    chord = np.sqrt(np.maximum(2.0 - 2.0 * (ego.cos * ex[:, None] + ego.sin * ey[:, None]).min(axis=1), 0.0))
-    ex, ey, chord = ex[..., None], ey[..., None], chord[..., None]  # (K, T+1, 1)
-    agent_xy = _at_steps(ctx.agent_xy, tidx)
-    rx, ry = agent_xy[..., 0] - mean[:, :, None, 0], agent_xy[..., 1] - mean[:, :, None, 1]  # (K, T+1, A)
-    dist = np.sqrt(rx * rx + ry * ry)
-    active = _at_steps(ctx.active, tidx)
-    radius = ctx.agent_radius
-    overlap = (dist <= spread + _ego_radius(ctx) + radius) & active
-
-    x = rx * ex + ry * ey
-    y = ry * ex - rx * ey
-    eps = spread + dist * chord
-    velocity, speed = _at_steps(ctx.agent_velocity, tidx), _at_steps(ctx.agent_speed, tidx)
-    closing = ego.speed.max(axis=1)[..., None] - (velocity[..., 0] * ex + velocity[..., 1] * ey) + speed * chord
-    closing = (
-        (x + eps > 0.0)
-        & (np.abs(y) - eps < 0.5 * vehicle.width + radius + cfg.ttc_lateral_margin)
-        & (x - eps - 0.5 * vehicle.length - radius < np.maximum(closing, 0.0) * cfg.ttc_time_hi)
-        & active
+    return kernels.pair_candidates(
+        ego.arrays, np.ascontiguousarray(tidx), ego.kp, _agents(ctx), _ego_radius(ctx), 0.5 * vehicle.length,
+        0.5 * vehicle.width, cfg.ttc_lateral_margin, cfg.ttc_time_hi, cfg.ttc_step_stride,
     )
-    return _unravel(np.flatnonzero(overlap), overlap.shape), _unravel(np.flatnonzero(closing), closing.shape)
 
 
 def _offroad_excursion(ego: _Ego, ctx: ScoringContext) -> np.ndarray:
     """δ (K, S): the largest signed distance [m] of any box corner outside the drivable area, 0 if none.
 
-    The bilinear signed distance at a point lies within a cell diagonal of the value of its nearest
-    cell, so corners whose nearest cell is deeper inside than a cell diagonal contribute 0 exactly;
-    only the corners nearer the boundary are evaluated bilinearly (``RoadMap.signed_distance``).
+    The bilinear signed distance (``RoadMap.signed_distance``) at a point lies within a cell diagonal of
+    the value of its nearest cell, so corners whose nearest cell is deeper inside than a cell diagonal
+    contribute 0 exactly; only the corners nearer the boundary are interpolated
+    (``score_kernels.offroad_excursion``).
     """
-    grid, sdf = ctx.road.raster.grid, ctx.road.raster.sdf.reshape(-1)
-    x, y = _corners_xy(ego, ctx.vehicle)  # (4, K, S, T+1) each
-    # nearest cell, clamped to the raster: its border is a non-drivable margin, so outside points are kept
-    col = np.minimum(np.maximum((x - grid.x0) / grid.resolution, 0.0), grid.shape[1] - 1).astype(np.intp)
-    row = np.minimum(np.maximum((y - grid.y0) / grid.resolution, 0.0), grid.shape[0] - 1).astype(np.intp)
-    coarse = sdf[row * grid.shape[1] + col].reshape(4, -1)
-    outside = np.zeros(coarse.shape)
-    # the bilinear value lies within a cell diagonal of the nearest cell's: only corners nearer the
-    # boundary than that can be outside
-    flat = np.flatnonzero(coarse > -np.sqrt(2.0) * grid.resolution)
-    if flat.size:
-        corners = np.stack([x.reshape(-1).take(flat), y.reshape(-1).take(flat)], axis=-1)
-        outside.reshape(-1)[flat] = np.maximum(ctx.road.signed_distance(corners), 0.0)
-    return outside.max(axis=0).reshape(ego.speed.shape).max(axis=-1)
-
-
-def _corners_xy(ego: _Ego, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
-    """Corner coordinates (4, K, S, T+1) [m] in PDM's order FL, RL, RR, FR (``box_corners``, corner-major
-    so that the per-corner slices are contiguous)."""
-    cx, cy = ego.center[..., 0], ego.center[..., 1]
-    fx, fy = 0.5 * vehicle.length * ego.cos, 0.5 * vehicle.length * ego.sin  # to the front
-    lx, ly = -0.5 * vehicle.width * ego.sin, 0.5 * vehicle.width * ego.cos  # to the left
-    x, y = np.empty((4,) + cx.shape), np.empty((4,) + cx.shape)
-    for coord, centre, forward, left in ((x, cx, fx, lx), (y, cy, fy, ly)):
-        front, rear = centre + forward, centre - forward
-        np.add(front, left, out=coord[0])
-        np.add(rear, left, out=coord[1])
-        np.subtract(rear, left, out=coord[2])
-        np.subtract(front, left, out=coord[3])
-    return x, y
+    return kernels.offroad_excursion(ego.arrays, 0.5 * ctx.vehicle.length, 0.5 * ctx.vehicle.width, _raster(ctx))
 
 
 @lru_cache(maxsize=64)
-def _savgol_operator(num_times: int, window: int, polyorder: int, deriv: int, delta: float) -> np.ndarray:
-    """``scipy.signal.savgol_filter`` (mode 'interp') along time as a matrix (T+1, T+1): the filter is linear,
-    so filtering the identity gives it once, and ``signal @ matrix`` filters a whole batch (..., T+1)."""
-    window = min(window, num_times)
-    matrix = savgol_filter(np.eye(num_times), window, polyorder, deriv=deriv, delta=delta, axis=0).T.copy()
-    matrix.setflags(write=False)
-    return matrix
+def _savgol_operators(num_times: int, jerk_window: int, yaw_window: int, delta: float) -> tuple[np.ndarray, np.ndarray]:
+    """The comfort filters (``scipy.signal.savgol_filter``, mode 'interp') along time as matrices: the filters
+    are linear, so filtering the identity gives each once, and ``signal @ matrix`` filters a batch (..., T+1).
+
+    Stage 1 (5, T+1, T+1), one per signal: SG(poly 2, horizon), SG(poly 2, ``jerk_window``) twice,
+    SG'(poly 2, ``yaw_window``), SG''(poly 3, ``yaw_window``); stage 2 (T+1, T+1): SG'(poly 2, horizon).
+    """
+
+    def operator(window: int, polyorder: int, deriv: int) -> np.ndarray:
+        window = min(window, num_times)
+        return savgol_filter(np.eye(num_times), window, polyorder, deriv=deriv, delta=delta, axis=0).T
+
+    smooth = operator(jerk_window, 2, 0)
+    first = np.stack([operator(num_times, 2, 0), smooth, smooth, operator(yaw_window, 2, 1),
+                      operator(yaw_window, 3, 2)])
+    second = np.ascontiguousarray(operator(num_times, 2, 1))
+    first.setflags(write=False)
+    second.setflags(write=False)
+    return first, second
 
 
 def _comfort_signals(states: np.ndarray, ctx: ScoringContext, rounded: bool) -> tuple[np.ndarray, ...]:
@@ -885,38 +688,36 @@ def _comfort_signals(states: np.ndarray, ctx: ScoringContext, rounded: bool) -> 
     window 8), poly 2, whole horizon); yaw rate / acceleration: SG' / SG''(unwrapped heading, poly 2 / 3,
     window 5). ``rounded`` rounds each stage to ``comfort_decimals`` like PDM (discrete form).
     """
-    cfg, dt = ctx.config, ctx.dt
-    num_times = states.shape[-2]
-    accel = states[..., StateIndex.ACCEL]
-    heading = states[..., StateIndex.HEADING]
-    # PDM's phase unwrap: remove the 2 pi jumps between consecutive headings
-    turns = np.zeros(heading.shape)
-    np.cumsum(np.round(np.diff(heading, axis=-1) / (2.0 * np.pi)), axis=-1, out=turns[..., 1:])
-    heading = heading - 2.0 * np.pi * turns
-
-    def filt(signal: np.ndarray, window: int, polyorder: int, deriv: int = 0) -> np.ndarray:
-        out = signal @ _savgol_operator(num_times, window, polyorder, deriv, dt)
-        return np.round(out, cfg.comfort_decimals) if rounded else out
-
-    signals = np.empty((5,) + accel.shape)
-    signals[0] = filt(accel, num_times, 2)
-    signals[1] = filt(filt(np.abs(accel), cfg.jerk_smoothing_window, 2), num_times, 2, 1)  # |(a_x, a_y)|, a_y = 0
-    signals[2] = filt(filt(accel, cfg.jerk_smoothing_window, 2), num_times, 2, 1)
-    signals[3] = filt(heading, cfg.yaw_window, 2, 1)
-    signals[4] = filt(heading, cfg.yaw_window, 3, 2)
+    cfg = ctx.config
+    num_anchors, num_samples, num_times, _ = states.shape
+    first, second = _savgol_operators(num_times, cfg.jerk_smoothing_window, cfg.yaw_window, ctx.dt)
+    # stage 1 filters every signal (one matrix product per signal), stage 2 differentiates the smoothed
+    # accelerations into the jerks
+    columns = (int(StateIndex.ACCEL), int(StateIndex.HEADING))
+    signals = np.matmul(kernels.comfort_inputs(np.ascontiguousarray(states, dtype=float), columns), first)
+    if rounded:
+        np.round(signals, cfg.comfort_decimals, out=signals)
+    signals[1:3] = signals[1:3] @ second
+    if rounded:
+        np.round(signals[1:3], cfg.comfort_decimals, out=signals[1:3])
     hi = np.array([cfg.max_lon_accel, cfg.max_abs_jerk, cfg.max_abs_lon_jerk, cfg.max_abs_yaw_rate,
                    cfg.max_abs_yaw_accel])
     lo = np.array([cfg.min_lon_accel, -cfg.max_abs_jerk, -cfg.max_abs_lon_jerk, -cfg.max_abs_yaw_rate,
                    -cfg.max_abs_yaw_accel])
-    return signals, lo[:, None, None, None], hi[:, None, None, None]
+    shape = (5, num_anchors, num_samples, num_times)
+    return signals.reshape(shape), lo[:, None, None, None], hi[:, None, None, None]
 
 
-def _speed_limit(ego: _Ego, ctx: ScoringContext, cell: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """nuPlan speed-limit compliance (K, S) over steps 1..T (§3.4)."""
-    limit = ctx.road.raster.speed_limit.reshape(-1)[cell]
-    limit = np.where(inside & np.isfinite(limit), limit, ctx.default_speed_limit)
-    overspeed = np.maximum(ego.speed - limit, 0.0)[..., 1:]
-    return np.maximum(0.0, 1.0 - overspeed.mean(axis=-1) / ctx.config.max_overspeed)
+def _comfort_extremes(states: np.ndarray, ctx: ScoringContext, rounded: bool) -> tuple[np.ndarray, ...]:
+    """min_t and max_t (5, K, S) of the filtered comfort signals, with their bounds lo, hi (5, 1, 1)."""
+    signals, lo, hi = _comfort_signals(states, ctx, rounded)
+    return signals.min(axis=-1), signals.max(axis=-1), lo[..., 0], hi[..., 0]
+
+
+def _speed_limit(ego: _Ego, ctx: ScoringContext) -> np.ndarray:
+    """nuPlan speed-limit compliance (K, S) over steps 1..T (§3.4); the limits are the raster's float32."""
+    excess = kernels.overspeed(ego.arrays, np.float32(ctx.default_speed_limit), _raster(ctx))
+    return np.maximum(0.0, 1.0 - excess.mean(axis=-1) / ctx.config.max_overspeed)
 
 
 def _aggregate(ctx: ScoringContext, no_collision, drivable, direction, progress, ttc, comfort, speed, progress_m,
