@@ -168,10 +168,9 @@ class ScoreConfig:
     """τ_lo [s], chosen here: at or below it a closing agent in the corridor scores 0."""
     ttc_time_hi: float = 1.6
     """τ_hi [s], chosen here: from it on 1; [τ_lo, τ_hi] is centred on nuPlan's 0.95 s bound (§3.4)."""
-    ttc_step_stride: int = 2
-    """Continuous TTC is evaluated at every ``r``-th step (chosen here: 2, i.e. 5 Hz, the rate of PDM's
-    occupancy maps, §2.6). The term is a smooth function of gap and closing speed, so its minimum over
-    time barely changes, and it is the costliest pair term of the CEM's inner loop."""
+    ttc_step_stride: int = 1
+    """Continuous TTC is evaluated at every ``r``-th step (chosen here: 1, every step at 10 Hz; 2 evaluates
+    it at 5 Hz, the rate of PDM's occupancy maps, §2.6, for about 0.1 ms less per CEM iteration)."""
     ttc_lateral_margin: float = 0.5
     """m_lat [m], chosen here: lateral clearance at which an agent leaves the ego's corridor."""
     comfort_scale: float = 0.2
