@@ -36,6 +36,7 @@ from interact.core.geometry import (
     polyline_arclength,
     polyline_heading,
     project_to_polyline,
+    wrap_angle,
 )
 
 MAX_LANES_PER_CELL = 4
@@ -188,7 +189,7 @@ class RoadMap:
                 nxt = preferred[0]
             else:
                 end_heading = lane.heading[-1]
-                nxt = min(options, key=lambda s: abs(np.angle(np.exp(1j * (self.lanes[s].heading[0] - end_heading)))))
+                nxt = min(options, key=lambda s: abs(float(wrap_angle(self.lanes[s].heading[0] - end_heading))))
             chain.append(nxt)
             covered += self.lanes[nxt].length
         return chain
@@ -228,7 +229,7 @@ class RoadMap:
             err = 0.0
             if heading is not None:
                 lane_heading = float(np.interp(s_clamped, lane.arclength, np.unwrap(lane.heading)))
-                err = abs(float(np.angle(np.exp(1j * (heading - lane_heading)))))
+                err = abs(float(wrap_angle(heading - lane_heading)))
             key = (round(dist, 1), err if heading is not None else abs(lat), abs(lat))
             if best_key is None or key < best_key:
                 best, best_key, best_dist = lane_id, key, dist

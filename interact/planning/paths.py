@@ -23,7 +23,7 @@ import heapq
 
 import numpy as np
 
-from interact.core.geometry import points_in_polygon, polyline_heading, project_to_polyline
+from interact.core.geometry import points_in_polygon, polyline_heading, project_to_polyline, wrap_angle
 from interact.core.roadmap import LaneKind
 from interact.core.types import Scene
 
@@ -52,7 +52,7 @@ def current_lane(scene: Scene) -> str:
             continue
         s, _ = project_to_polyline(xy[None], lane.centerline, lane.arclength)
         lane_heading = np.interp(np.clip(s[0], 0.0, lane.length), lane.arclength, np.unwrap(lane.heading))
-        err = abs(float(np.angle(np.exp(1j * (ego.heading - lane_heading)))))
+        err = abs(float(wrap_angle(ego.heading - lane_heading)))
         if err < best_err:
             best, best_err = lane_id, err
     if best is not None:
@@ -130,5 +130,5 @@ def sample_path(xy: np.ndarray, s: np.ndarray, s_query: np.ndarray, heading: np.
     heading = path_headings(xy) if heading is None else heading
     q = np.clip(np.asarray(s_query, dtype=float), 0.0, s[-1])
     out = np.stack([np.interp(q, s, xy[:, 0]), np.interp(q, s, xy[:, 1]), np.interp(q, s, heading)], axis=-1)
-    out[..., 2] = (out[..., 2] + np.pi) % (2.0 * np.pi) - np.pi
+    out[..., 2] = wrap_angle(out[..., 2])
     return out
