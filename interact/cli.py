@@ -107,8 +107,10 @@ def _cmd_demo(args) -> int:
     print(f"Reference scene {REFERENCE_SCENE_PATH}: the ego's lane ends ahead; it must merge into traffic.\n")
     for name in ("interact", "pdm-closed"):
         planner = make_planner(name, predictor="cv", seed=args.seed)
+        planner.plan(scene)  # the first call loads (or, once after installing, compiles) the numba kernels
         print(summary(planner.plan(scene), scene, name))
         print()
+    print("Timings are of a second, warm call; `interact latency` measures them properly.")
     return 0
 
 
