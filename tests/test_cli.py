@@ -46,3 +46,9 @@ def test_latency_json_keys(capsys):
                 "ratio_to_pdm_closed"):
         assert out[key] > 0
     assert out["num_agents"] == 30 and out["fallbacks"] == 0
+
+
+def test_demo_plans_with_both_planners(capsys):
+    assert main(["demo"]) == 0
+    text = capsys.readouterr().out
+    assert "planner interact" in text and "planner pdm-closed" in text and "FELL BACK" not in text

@@ -145,3 +145,16 @@ def test_scene_without_agents():
     # Free road: the plan keeps moving forward along its lane.
     assert result.trajectory.poses[40, 0] > scene.ego.x + 30.0
     assert abs(result.refined[result.selected, -1, StateIndex.HEADING]) < 0.2
+
+
+def test_reference_scene_lane_change_into_the_route_lane(reference):
+    """The ego's lane ends 100 m ahead: INTERACT merges into the route lane within the 4 s plan, with
+    no predicted collision, while PDM-Closed (no lane-change proposals) keeps its lane."""
+    from interact.planning.pdm_closed import PDMClosedPlanner
+
+    result = InteractPlanner(FAST).plan(reference)
+    y_at_4s = result.trajectory.poses[40, 1]
+    assert abs(y_at_4s - 3.5) < 0.5  # the middle lane's centreline is y = 3.5 m
+    assert result.scores["no_collision"][result.selected] == 1.0
+    pdm = PDMClosedPlanner().plan(reference)
+    assert abs(pdm.trajectory.poses[40, 1]) < 0.5
