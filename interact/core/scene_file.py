@@ -37,6 +37,31 @@ _AGENT_KEYS = ("ids", "types", "history_steps", "length", "width", *_HISTORY_KEY
 _ROUTE_KEYS = ("lane_ids", "goal_xy")
 
 
+def map_to_dict(road: RoadMap) -> dict[str, Any]:
+    """The ``map`` object of the scene document (docs/scene-format.md); shared by every file that stores a map."""
+    return {
+        "resolution": float(road.resolution),
+        "metadata": road.metadata,
+        "lanes": [
+            {
+                "id": lane.id,
+                "kind": LaneKind(lane.kind).name.lower(),
+                "centerline": np.asarray(lane.centerline, float).tolist(),
+                "width": np.asarray(lane.width, float).tolist(),
+                "speed_limit": float(lane.speed_limit),
+                "left": lane.left,
+                "right": lane.right,
+                "opposite": lane.opposite,
+                "successors": list(lane.successors),
+                "predecessors": list(lane.predecessors),
+            }
+            for lane in road.lanes.values()
+        ],
+        "areas": [np.asarray(p, float).tolist() for p in road.areas],
+        "crosswalks": [np.asarray(p, float).tolist() for p in road.crosswalks],
+    }
+
+
 def scene_to_dict(scene: Scene) -> dict[str, Any]:
     """The JSON document of a scene (see docs/scene-format.md); plain Python types only."""
     m, a, e, v = scene.map, scene.agents, scene.ego, scene.vehicle
@@ -47,27 +72,7 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
         "metadata": scene.metadata,
         "vehicle": {k: float(getattr(v, k)) for k in _VEHICLE_KEYS},
         "ego": {k: float(getattr(e, k)) for k in _EGO_KEYS},
-        "map": {
-            "resolution": float(m.resolution),
-            "metadata": m.metadata,
-            "lanes": [
-                {
-                    "id": lane.id,
-                    "kind": LaneKind(lane.kind).name.lower(),
-                    "centerline": np.asarray(lane.centerline, float).tolist(),
-                    "width": np.asarray(lane.width, float).tolist(),
-                    "speed_limit": float(lane.speed_limit),
-                    "left": lane.left,
-                    "right": lane.right,
-                    "opposite": lane.opposite,
-                    "successors": list(lane.successors),
-                    "predecessors": list(lane.predecessors),
-                }
-                for lane in m.lanes.values()
-            ],
-            "areas": [np.asarray(p, float).tolist() for p in m.areas],
-            "crosswalks": [np.asarray(p, float).tolist() for p in m.crosswalks],
-        },
+        "map": map_to_dict(m),
         "agents": {
             "ids": list(a.ids),
             "types": [AGENT_TYPE_NAMES[AgentType(int(t))] for t in a.types],
@@ -184,7 +189,8 @@ def _lane(ldoc: Any, index: int) -> Lane:
     )
 
 
-def _road_map(mdoc: Any) -> RoadMap:
+def map_from_dict(mdoc: Any) -> RoadMap:
+    """Read a ``map`` object (``map_to_dict``); any problem raises ``InvalidSceneError`` naming the map field."""
     mdoc = _object(mdoc, "map", _MAP_KEYS)
     lanes: dict[str, Lane] = {}
     for i, ldoc in enumerate(_list(mdoc["lanes"], "map.lanes")):
@@ -261,7 +267,7 @@ def _scene_from_dict(doc: Any) -> Scene:
     rdoc = _object(doc["route"], "route", _ROUTE_KEYS)
     goal = rdoc["goal_xy"]
     scene = Scene(
-        map=_road_map(doc["map"]),
+        map=map_from_dict(doc["map"]),
         ego=EgoState(**{k: _number(edoc[k], f"ego.{k}") for k in _EGO_KEYS}),
         agents=_agents(doc["agents"]),
         route=Route(
