@@ -1,0 +1,157 @@
+"""Importers of recorded scenes (CommonRoad XML, Argoverse 2 parquet + map JSON) into the planner's ``Scene``.
+
+``interact.io.commonroad.import_commonroad`` and ``interact.io.av2.import_av2`` each return an
+``ImportedScene``: the ``Scene`` at the chosen current step plus every recorded trajectory for log
+replay. The heavy readers (``commonroad-io``, ``pyarrow``; extras ``[commonroad]`` and ``[av2]``) are
+imported only inside those functions, so importing this package needs neither.
+
+This module holds what both importers share: the result types, lanes from boundary polylines,
+history windows and the route search. Frames and units are the scene's (docs/scene-format.md):
+world-frame metres, radians CCW from +x, integer steps at ``DT`` = 0.1 s.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from interact.core.geometry import polyline_arclength
+from interact.core.roadmap import RoadMap
+from interact.core.types import Agents, Scene
+
+HISTORY_STEPS = 21
+"""History columns of the imported scene (2 s at DT plus the current step) where the recording has them."""
+
+MIN_POINT_SPACING = 1e-3
+"""Centreline points closer than this [m] are merged: the scene format forbids repeated vertices."""
+
+
+class SceneImportError(Exception):
+    """Base of the importers' errors; each importer raises its own subclass naming the file and problem."""
+
+
+@dataclass(frozen=True)
+class EgoTrack:
+    """A recorded ego trajectory (AV2's "AV" track). Arrays (T,): column ``j`` is recording step ``j``.
+
+    ``x, y`` are the REAR AXLE [m] in the world frame, ``heading`` [rad], ``speed`` [m/s] along the
+    heading; ``valid`` marks the observed steps.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True)
+class ImportedScene:
+    """An imported recording.
+
+    ``scene``: the planner's view at recording step ``scene.timestep`` (up to ``HISTORY_STEPS`` of history).
+    ``recorded``: every recorded agent except the ego over the whole recording, as ``Agents`` whose
+    column ``j`` is recording step ``j`` (so ``recorded.x[:, scene.timestep]`` is the current step);
+    ``valid`` is False where an agent was not observed. ``ego``: the recorded ego, or None where the
+    source has none (CommonRoad planning problems only give the initial state).
+    """
+
+    scene: Scene
+    recorded: Agents
+    ego: EgoTrack | None
+
+
+def resample_polyline(xy: np.ndarray, num: int) -> np.ndarray:
+    """``num`` points (num, 2) at equal arc-length fractions along polyline ``xy`` (P, 2)."""
+    s = polyline_arclength(xy)
+    q = np.linspace(0.0, s[-1], num)
+    return np.stack([np.interp(q, s, xy[:, 0]), np.interp(q, s, xy[:, 1])], axis=-1)
+
+
+def lane_geometry(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centreline (P, 2) and width (P,) [m] of a lane from its left and right boundaries (in driving direction).
+
+    Both boundaries are resampled to the same number of points at equal arc-length fractions (the
+    sources give them with different vertex counts), the centreline is their mean and the width the
+    distance between matching points; points closer than ``MIN_POINT_SPACING`` are dropped.
+    """
+    left = _dedupe(np.asarray(left, float))
+    right = _dedupe(np.asarray(right, float))
+    num = max(len(left), len(right), 2)
+    lb, rb = resample_polyline(left, num), resample_polyline(right, num)
+    centre = 0.5 * (lb + rb)
+    width = np.hypot(*(lb - rb).T)
+    keep = _keep_mask(centre)
+    return centre[keep], width[keep]
+
+
+def _keep_mask(xy: np.ndarray) -> np.ndarray:
+    """Drop each point closer than MIN_POINT_SPACING to the previous kept one (the last point is always kept)."""
+    keep = np.ones(len(xy), bool)
+    last = xy[0]
+    for i in range(1, len(xy)):
+        if np.hypot(*(xy[i] - last)) < MIN_POINT_SPACING:
+            keep[i] = False
+        else:
+            last = xy[i]
+    if not keep[-1]:  # end on the true end point: it replaces the kept point just before it
+        last_kept = np.flatnonzero(keep)[-1]
+        keep[last_kept] = last_kept == 0
+        keep[-1] = True
+    return keep
+
+
+def _dedupe(xy: np.ndarray) -> np.ndarray:
+    return xy[_keep_mask(xy)] if len(xy) > 1 else xy
+
+
+def history_window(recorded: Agents, step: int, history: int = HISTORY_STEPS) -> Agents:
+    """The scene's agents at recording step ``step``: columns ``step - H + 1 .. step`` (H = min(history, step + 1)),
+    keeping the agents observed at least once in that window."""
+    lo = max(0, step - history + 1)
+    cols = slice(lo, step + 1)
+    window = Agents(
+        recorded.ids, recorded.types, recorded.length, recorded.width, recorded.x[:, cols], recorded.y[:, cols],
+        recorded.heading[:, cols], recorded.vx[:, cols], recorded.vy[:, cols], recorded.valid[:, cols],
+    )
+    return window.select(window.valid.any(axis=1))
+
+
+def route_to_goal(road: RoadMap, start_lane: str, goal_lanes: Sequence[str]) -> tuple[str, ...] | None:
+    """Shortest successor chain (fewest lanes) from ``start_lane`` or one of its same-direction neighbours to a
+    goal lane, extended through further goal lanes that succeed it; None when no goal lane is reachable.
+
+    Starting from the neighbours too covers goals in an adjacent lane: the route then begins on the
+    neighbour and the lane change is part of the mission (``Route`` allows that).
+    """
+    goals = set(goal_lanes)
+    block = road.roadblock([start_lane])
+    # The ego's own lane first, so a goal reachable without a lane change is preferred at equal length.
+    starts = [start_lane] + sorted(block - {start_lane})
+    parent: dict[str, str | None] = {s: None for s in starts}
+    queue = deque(starts)
+    while queue:
+        lane_id = queue.popleft()
+        if lane_id in goals:
+            chain = [lane_id]
+            while parent[chain[-1]] is not None:
+                chain.append(parent[chain[-1]])
+            chain.reverse()
+            while True:  # run on through goal lanes that follow (a goal region spanning a lane sequence)
+                nxt = [s for s in road.lanes[chain[-1]].successors if s in goals and s not in chain]
+                if not nxt:
+                    return tuple(chain)
+                chain.append(nxt[0])
+        for succ in road.lanes[lane_id].successors:
+            if succ in road.lanes and succ not in parent:
+                parent[succ] = lane_id
+                queue.append(succ)
+    return None
+
+
+def same_direction(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two centrelines (P, 2) run the same way: their start-to-end chords make an angle under 90 deg."""
+    return float(np.dot(a[-1] - a[0], b[-1] - b[0])) > 0.0
