@@ -94,6 +94,11 @@ def _cmd_plan(args) -> int:
     scene = Scene.load(args.scene)
     planner = make_planner(args.planner, predictor=args.predictor, seed=args.seed)
     result = planner.plan(scene)
+    if args.png:
+        from interact.viz import render_plan  # matplotlib only when a picture is asked for
+
+        render_plan(scene, result, args.png, title=f"{args.scene} - {planner.name}")
+        print(f"wrote {args.png}", file=sys.stderr)
     if args.json:
         print(json.dumps(result_to_json(result, planner, str(args.scene), args.seed)))
     else:
@@ -144,6 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--predictor", choices=sorted(PREDICTORS), default="cv")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print JSON instead of a summary")
+    p.add_argument("--png", default=None, help="also draw a bird's-eye view of the cycle to this PNG file")
     p.set_defaults(func=_cmd_plan)
 
     p = sub.add_parser("demo", help="plan the reference scene with INTERACT and PDM-Closed")

@@ -52,3 +52,9 @@ def test_demo_plans_with_both_planners(capsys):
     assert main(["demo"]) == 0
     text = capsys.readouterr().out
     assert "planner interact" in text and "planner pdm-closed" in text and "FELL BACK" not in text
+
+
+def test_plan_png(tmp_path, capsys):
+    out = tmp_path / "bev.png"
+    assert main(["plan", str(REFERENCE_SCENE_PATH), "--planner", "pdm-closed", "--png", str(out)]) == 0
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
