@@ -48,6 +48,7 @@ from interact.core.roadmap import RoadMap
 from interact.core.timing import DT
 from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
 from interact.planning.result import Planner
+from interact.sim.behaviours import apply_behaviours, behaviour_modes
 from interact.sim.log import RunLog, Tracks
 from interact.sim.sumo_map import road_map_from_net
 
@@ -280,6 +281,11 @@ class SumoEngine:
         return AgentBoxes(ids, dims[:, 0].copy(), dims[:, 1].copy(), fx - half * c, fy - half * s, heading,
                           speed * c, speed * s)
 
+    @property
+    def traci(self):
+        """The running libsumo module (TraCI API), for per-step hooks such as ``interact.sim.behaviours``."""
+        return self._sumo
+
     def vehicle_speed(self, vehicle_id: str) -> float:
         """SUMO's speed of one vehicle [m/s]."""
         return float(self._sumo.vehicle.getSpeed(vehicle_id))
@@ -400,14 +406,17 @@ def expert_run(run: ScenarioRun, road: RoadMap) -> np.ndarray:
     """The reference ego states (M+1, 7), M <= ``run.steps``: SUMO's own driver drives the ego from its start
     along the route's edges through the same traffic (it stops early if the ego leaves the network)."""
     start = state_from_ego(run.ego_start.state(road))
+    modes = behaviour_modes(run.traffic)
     with SumoEngine(run.net_path, run.seed, run.sumo_options) as engine:
         for spec in run.traffic:
             engine.add_vehicle(spec)
         engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id), start, run.vehicle, external=False)
-        engine.step()
+        boxes = engine.step()
         states = [engine.ego_state(run.vehicle)]
         for _ in range(run.steps):
-            engine.step()
+            # The same behaviour modes as in closed loop: cautious agents yield to SUMO's ego too.
+            apply_behaviours(engine.traci, states[-1], run.vehicle, boxes, modes, DT)
+            boxes = engine.step()
             if not engine.has_ego():
                 break
             states.append(engine.ego_state(run.vehicle, states[-1]))
@@ -429,6 +438,7 @@ def closed_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None = None
     road = road_map_from_net(run.net_path)
     route = Route(run.route_lanes, None if run.goal_xy is None else np.asarray(run.goal_xy, dtype=float))
     state = state_from_ego(run.ego_start.state(road))
+    modes = behaviour_modes(run.traffic)  # agent id -> assertive / cautious, carried by the vehicle-type ids
     history, recorder = AgentHistory(), _TrackRecorder()
     ego_states, overhead, fell_back = [state], [], 0
     with SumoEngine(run.net_path, run.seed, run.sumo_options) as engine:
@@ -449,6 +459,8 @@ def closed_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None = None
             _, states = track(state, result.trajectory.poses[None], run.vehicle, lqr, num_steps=1, lags=True)
             state = states[0, 1].copy()
             engine.place_ego(state, run.vehicle)
+            # Cautious agents yield to the ego's swept path before SUMO moves them (interPlan's behaviours).
+            apply_behaviours(engine.traci, state, run.vehicle, boxes, modes, DT)
             boxes = engine.step()
             overhead.append((t1 - t0) + (time.perf_counter() - t2))
             ego_states.append(state)
