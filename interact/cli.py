@@ -138,6 +138,24 @@ def _cmd_latency(args) -> int:
     return 0
 
 
+def _cmd_bench(args) -> int:
+    from interact.bench.runner import run_benchmark
+
+    summary = run_benchmark(args.suite.split(","), args.planner.split(","), args.out, predictor=args.predictor,
+                            workers=args.workers, limit=args.limit, resume=args.resume)
+    terms = sorted({t for doc in summary["planners"].values() for t in doc["terms"]})
+    print(f"{'planner':<12} {'runs':>4} {'failed':>6} {'score':>6}  " + " ".join(f"{t[:12]:>12}" for t in terms))
+    for name, doc in summary["planners"].items():
+        values = " ".join(f"{doc['terms'].get(t, float('nan')):12.3f}" for t in terms)
+        print(f"{name:<12} {doc['scenarios']:>4} {doc['failed']:>6} {doc['score']:6.3f}  {values}")
+        for suite, sub in doc["by_suite"].items():
+            print(f"  {suite:<10} {sub['scenarios']:>4} {sub['failed']:>6} {sub['score']:6.3f}")
+    for failure in summary["failures"]:
+        print(f"FAILED {failure['planner']} on {failure['scenario_id']}: {failure['error'].strip().splitlines()[-1]}")
+    print(f"outputs in {args.out}: results.parquet, summary.json, config.json, logs/<planner>/<scenario>/")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="interact", description="INTERACT interactive motion planner")
     parser.add_argument("--version", action="version", version=__version__)
@@ -164,6 +182,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scene", default=None, help="scene file (default: the reference scene)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_latency)
+
+    p = sub.add_parser("bench", help="closed-loop SUMO benchmark of planners on scenario suites")
+    p.add_argument("--suite", required=True, help="suite name(s), comma separated (lane-change, smoke, ...)")
+    p.add_argument("--planner", required=True, help="planner name(s), comma separated")
+    p.add_argument("--predictor", choices=sorted(PREDICTORS), default="cv")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPUs; 0: sequential)")
+    p.add_argument("--limit", type=int, default=None, help="run only the first N scenarios of each suite")
+    p.add_argument("--resume", action="store_true", help="skip the scenarios already finished in --out")
+    p.add_argument("--out", required=True, help="output directory")
+    p.set_defaults(func=_cmd_bench)
     return parser
 
 

@@ -1,0 +1,129 @@
+"""The benchmark runner (``interact.bench.runner``) on the first two ``smoke`` scenarios with PDM-Closed."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+
+from interact.bench.runner import FAILED, OK, read_results, run_benchmark
+from interact.planning.registry import make_planner
+from interact.sim.metrics import MULTIPLICATIVE, WEIGHTS
+from interact.sim.scenarios import SUITES
+
+FAILING_SEED = SUITES["smoke"][1].key.seed
+"""The second smoke scenario: the test planners below break on it only."""
+RUN = {"suites": ["smoke"], "planners": ["pdm-closed"], "limit": 2, "progress": False}
+
+
+class _Raising:
+    name = "pdm-closed"
+
+    def plan(self, scene):
+        raise RuntimeError("planner crashed on purpose")
+
+
+class _Dying:
+    name = "pdm-closed"
+
+    def plan(self, scene):
+        os._exit(3)  # like a segfault in SUMO: the worker process is gone without a Python exception
+
+
+# Module-level factories: the process pool pickles them by name.
+def raising_factory(name, predictor="cv", seed=0):
+    return _Raising() if seed == FAILING_SEED else make_planner(name, predictor=predictor, seed=seed)
+
+
+def dying_factory(name, predictor="cv", seed=0):
+    return _Dying() if seed == FAILING_SEED else make_planner(name, predictor=predictor, seed=seed)
+
+
+def _comparable(rows):
+    """Rows without the timing columns (which differ from run to run)."""
+    return [{k: v for k, v in r.items() if not k.startswith(("timing_", "overhead_"))} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def sequential(tmp_path_factory):
+    out = tmp_path_factory.mktemp("seq")
+    summary = run_benchmark(workers=0, out_dir=out, **RUN)
+    return out, summary
+
+
+def test_sequential_writes_every_output_and_term(sequential):
+    out, summary = sequential
+    rows = read_results(out / "results.parquet")
+    ids = [s.id for s in SUITES["smoke"][:2]]
+    assert [(r["scenario_id"], r["planner"]) for r in rows] == [(i, "pdm-closed") for i in ids]
+    terms = {*MULTIPLICATIVE, *WEIGHTS, "ego_progress_along_expert_route", "time_to_collision_within_bound",
+             "speed_limit_compliance", "ego_is_comfortable", "lane_changes_to_goal", "score"}
+    for row in rows:
+        assert row["status"] == OK and row["error"] is None
+        assert terms <= set(row) and 0.0 <= row["score"] <= 1.0
+        assert row["suite"] == "smoke" and row["density"] in ("low", "medium") and row["fallbacks"] >= 0
+        assert row["timing_wall_p50_ms"] <= row["timing_wall_p95_ms"] <= row["timing_wall_max_ms"]
+        assert "timing_total_p95_ms" in row and "overhead_p95_ms" in row
+        assert (out / "logs" / "pdm-closed" / row["scenario_id"] / "run.json").exists()
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc == json.loads(json.dumps(summary))
+    mine = doc["planners"]["pdm-closed"]
+    assert mine["scenarios"] == 2 and mine["failed"] == 0 and not doc["failures"]
+    assert mine["score"] == pytest.approx(sum(r["score"] for r in rows) / 2)
+    assert set(mine["by_density"]) == {"low", "medium"} and set(mine["by_suite"]) == {"smoke"}
+    config = json.loads((out / "config.json").read_text())
+    assert config["seeds"] == {s.id: s.key.seed for s in SUITES["smoke"][:2]}
+    assert config["planners"]["pdm-closed"]["type"] == "PDMClosedPlanner"
+    assert config["hardware"]["cpu_count"] == os.cpu_count()
+    assert not list((out / "tmp").iterdir())  # the scenario builds are cleaned up
+
+
+def test_pool_matches_sequential(sequential, tmp_path):
+    run_benchmark(workers=2, out_dir=tmp_path, **RUN)
+    pooled = read_results(tmp_path / "results.parquet")
+    assert _comparable(pooled) == _comparable(read_results(sequential[0] / "results.parquet"))
+
+
+def test_determinism_same_seed_same_row(sequential, tmp_path):
+    run_benchmark(workers=0, out_dir=tmp_path, **{**RUN, "limit": 1})
+    again = read_results(tmp_path / "results.parquet")
+    assert _comparable(again) == _comparable(read_results(sequential[0] / "results.parquet"))[:1]
+
+
+def test_raising_planner_fails_its_scenario_only(tmp_path):
+    summary = run_benchmark(workers=0, out_dir=tmp_path, factory=raising_factory, **RUN)
+    good, bad = read_results(tmp_path / "results.parquet")
+    assert good["status"] == OK and good["score"] > 0
+    assert bad["status"] == FAILED and bad["score"] == 0.0 and "planner crashed on purpose" in bad["error"]
+    assert "Traceback" in bad["error"]
+    assert summary["planners"]["pdm-closed"]["failed"] == 1
+    assert summary["planners"]["pdm-closed"]["score"] == pytest.approx(good["score"] / 2)
+    assert [f["scenario_id"] for f in summary["failures"]] == [bad["scenario_id"]]
+
+
+def test_killed_worker_costs_its_scenario_only(tmp_path):
+    run_benchmark(workers=2, out_dir=tmp_path, factory=dying_factory, **RUN)
+    good, bad = read_results(tmp_path / "results.parquet")
+    assert good["status"] == OK and good["score"] > 0
+    assert bad["status"] == FAILED and bad["score"] == 0.0 and "worker process died" in bad["error"]
+
+
+def test_resume_skips_finished_rows(tmp_path):
+    calls = []
+
+    def counting_factory(name, predictor="cv", seed=0):
+        calls.append(seed)
+        return make_planner(name, predictor=predictor, seed=seed)
+
+    run_benchmark(workers=0, out_dir=tmp_path, factory=raising_factory, **RUN)
+    logs = tmp_path / "logs" / "pdm-closed"
+    first = SUITES["smoke"][0].id
+    mtime = (logs / first / "run.npz").stat().st_mtime_ns
+    run_benchmark(workers=0, out_dir=tmp_path, factory=counting_factory, resume=True, **{**RUN, "limit": 3})
+    # One factory call for config.json, then only the failed and the new scenario run.
+    assert calls == [0, *(s.key.seed for s in SUITES["smoke"][1:3])]
+    assert (logs / first / "run.npz").stat().st_mtime_ns == mtime
+    rows = read_results(tmp_path / "results.parquet")
+    assert [r["scenario_id"] for r in rows] == [s.id for s in SUITES["smoke"]]
+    assert all(r["status"] == OK for r in rows)
