@@ -15,7 +15,7 @@ from interact.core.errors import InvalidSceneError
 from interact.core.types import Scene
 from interact.planning.registry import PLANNERS, PREDICTORS, make_planner
 from interact.planning.result import PlanResult
-from interact.scenes.synthetic import REFERENCE_SCENE_PATH, load_reference_scene
+from interact.scenes.synthetic import load_reference_scene
 
 
 def _jsonable(value):
@@ -108,14 +108,12 @@ def _cmd_plan(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    scene = load_reference_scene()
-    print(f"Reference scene {REFERENCE_SCENE_PATH}: the ego's lane ends ahead; it must merge into traffic.\n")
-    for name in ("interact", "pdm-closed"):
-        planner = make_planner(name, predictor="cv", seed=args.seed)
-        planner.plan(scene)  # the first call loads (or, once after installing, compiles) the numba kernels
-        print(summary(planner.plan(scene), scene, name))
-        print()
-    print("Timings are of a second, warm call; `interact latency` measures them properly.")
+    from interact.bench.runner import run_benchmark
+
+    print("INTERACT and PDM-Closed in closed loop on SUMO: six lane-change scenarios (the ego's lane ends; "
+          "its goal lane is one or two lanes away), 20 s each, reactive traffic.\n")
+    summary = run_benchmark(["demo"], ["interact", "pdm-closed"], args.out, predictor="cv", workers=args.workers)
+    _print_summary(summary, args.out)
     return 0
 
 
@@ -143,6 +141,12 @@ def _cmd_bench(args) -> int:
 
     summary = run_benchmark(args.suite.split(","), args.planner.split(","), args.out, predictor=args.predictor,
                             workers=args.workers, limit=args.limit, resume=args.resume)
+    _print_summary(summary, args.out)
+    return 0
+
+
+def _print_summary(summary: dict, out: str) -> None:
+    """The benchmark's score table per planner and suite, its failures and where the outputs are."""
     terms = sorted({t for doc in summary["planners"].values() for t in doc["terms"]})
     print(f"{'planner':<12} {'runs':>4} {'failed':>6} {'score':>6}  " + " ".join(f"{t[:12]:>12}" for t in terms))
     for name, doc in summary["planners"].items():
@@ -152,8 +156,7 @@ def _cmd_bench(args) -> int:
             print(f"  {suite:<10} {sub['scenarios']:>4} {sub['failed']:>6} {sub['score']:6.3f}")
     for failure in summary["failures"]:
         print(f"FAILED {failure['planner']} on {failure['scenario_id']}: {failure['error'].strip().splitlines()[-1]}")
-    print(f"outputs in {args.out}: results.parquet, summary.json, config.json, logs/<planner>/<scenario>/")
-    return 0
+    print(f"outputs in {out}: results.parquet, summary.json, config.json, logs/<planner>/<scenario>/")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -170,8 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--png", default=None, help="also draw a bird's-eye view of the cycle to this PNG file")
     p.set_defaults(func=_cmd_plan)
 
-    p = sub.add_parser("demo", help="plan the reference scene with INTERACT and PDM-Closed")
-    p.add_argument("--seed", type=int, default=0)
+    p = sub.add_parser("demo", help="INTERACT vs PDM-Closed in closed loop on six SUMO lane-change scenarios")
+    p.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+    p.add_argument("--workers", type=int, default=None, help="parallel scenarios (default: CPU count)")
     p.set_defaults(func=_cmd_demo)
 
     p = sub.add_parser("latency", help="per-stage planning latency on the reference scene")

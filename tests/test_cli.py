@@ -48,10 +48,15 @@ def test_latency_json_keys(capsys):
     assert out["num_agents"] == 30 and out["fallbacks"] == 0
 
 
-def test_demo_plans_with_both_planners(capsys):
-    assert main(["demo"]) == 0
+@pytest.mark.slow
+def test_demo_runs_both_planners_in_closed_loop(tmp_path, capsys):
+    """The README's main command, end to end: six SUMO lane-change scenarios per planner (~40 s)."""
+    assert main(["demo", "--out", str(tmp_path)]) == 0
     text = capsys.readouterr().out
-    assert "planner interact" in text and "planner pdm-closed" in text and "FELL BACK" not in text
+    assert "interact " in text and "pdm-closed " in text and "FAILED" not in text
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert set(summary["planners"]) == {"interact", "pdm-closed"}
+    assert all(doc["scenarios"] == 6 and doc["failed"] == 0 for doc in summary["planners"].values())
 
 
 def test_plan_png(tmp_path, capsys):

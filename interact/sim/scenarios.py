@@ -232,7 +232,13 @@ def _smoke_suite() -> tuple[ScenarioSpec, ...]:
                  for i, (d, b, g) in enumerate(combos))
 
 
-SUITES: dict[str, tuple[ScenarioSpec, ...]] = {"lane-change": _lane_change_suite(), "smoke": _smoke_suite()}
+_LANE_CHANGE = _lane_change_suite()
+SUITES: dict[str, tuple[ScenarioSpec, ...]] = {
+    "lane-change": _LANE_CHANGE,
+    "smoke": _smoke_suite(),
+    # `interact demo`: two lane-change scenarios per density (one and two lanes to the goal), a few minutes.
+    "demo": tuple(_LANE_CHANGE[i] for i in (0, 1, 10, 11, 20, 21)),
+}
 """Suite name -> its scenarios (``SUITE_VERSION``)."""
 
 
