@@ -34,7 +34,7 @@ from scipy.signal import lfilter
 
 from interact.core.geometry import wrap_angle
 from interact.core.timing import DT
-from interact.core.types import EgoState, VehicleParams
+from interact.core.types import EgoState, Trajectory, VehicleParams
 
 
 class StateIndex(enum.IntEnum):
@@ -55,6 +55,16 @@ def state_from_ego(ego: EgoState) -> np.ndarray:
     """The (7,) state array of an ``EgoState``."""
     return np.array(
         [ego.x, ego.y, ego.heading, ego.speed, ego.acceleration, ego.steering_angle, ego.yaw_rate], dtype=float
+    )
+
+
+def trajectory_from_states(states: np.ndarray, controls: np.ndarray | None = None) -> Trajectory:
+    """The ``Trajectory`` of rear-axle states (T+1, 7) and the controls (T, 2) that produced them."""
+    return Trajectory(
+        poses=states[:, : StateIndex.HEADING + 1].copy(),
+        speed=states[:, StateIndex.SPEED].copy(),
+        acceleration=states[:, StateIndex.ACCEL].copy(),
+        controls=None if controls is None else np.array(controls),
     )
 
 

@@ -9,7 +9,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from interact.core.control import LQRConfig, track
-from interact.core.dynamics import rollout, state_from_ego
+from interact.core.dynamics import rollout, state_from_ego, trajectory_from_states
 from interact.core.geometry import interpolate_polyline, project_to_polyline
 from interact.core.timing import DT
 from interact.core.types import Scene, Trajectory, VehicleParams
@@ -187,7 +187,7 @@ def extend_plan(states: np.ndarray, controls: np.ndarray, path: tuple[np.ndarray
     horizon = states.shape[0] - 1
     extra = steps - horizon
     if extra <= 0:
-        return _trajectory(states[: steps + 1], controls[:steps])
+        return trajectory_from_states(states[: steps + 1], controls[:steps])
     xy, s = path
     s_end, _ = project_to_polyline(states[-1:, :2], xy, s)
     v_end = max(float(states[-1, 3]), 0.0)
@@ -195,9 +195,4 @@ def extend_plan(states: np.ndarray, controls: np.ndarray, path: tuple[np.ndarray
     pos, heading = interpolate_polyline(xy, s, s_ref)
     reference = np.concatenate([pos, heading[:, None]], axis=-1)[None]
     tail_u, tail_x = track(states[-1], reference, vehicle, lqr, num_steps=extra)
-    return _trajectory(np.concatenate([states, tail_x[0, 1:]], axis=0), np.concatenate([controls, tail_u[0]], axis=0))
-
-
-def _trajectory(states: np.ndarray, controls: np.ndarray) -> Trajectory:
-    return Trajectory(poses=states[:, :3].copy(), speed=states[:, 3].copy(), acceleration=states[:, 4].copy(),
-                      controls=controls.copy())
+    return trajectory_from_states(np.concatenate([states, tail_x[0, 1:]]), np.concatenate([controls, tail_u[0]]))

@@ -57,7 +57,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from interact.core.control import LQRConfig, track
-from interact.core.dynamics import center_xy, rollout, state_from_ego
+from interact.core.dynamics import center_xy, rollout, state_from_ego, trajectory_from_states
 from interact.core.geometry import box_overlap_depth, polyline_arclength, project_to_polyline
 from interact.core.timing import DT
 from interact.core.types import AgentType, Scene, Trajectory, VehicleParams
@@ -424,7 +424,7 @@ def _straight_braking(scene: Scene, vehicle: VehicleParams, steps: int, decel: f
     v = _braking_speeds(scene.ego.speed, decel, steps)
     controls = np.stack([np.diff(v) / DT, np.zeros(steps)], axis=-1)
     states = rollout(state0, controls, vehicle)
-    return Trajectory(states[:, :3], states[:, 3], states[:, 4], controls)
+    return trajectory_from_states(states, controls)
 
 
 def braking_fallback(
@@ -458,7 +458,7 @@ def braking_fallback(
         controls, states = track(state_from_ego(scene.ego), reference[None], vehicle, lqr, num_steps=steps)
         if not np.isfinite(states).all():
             raise FloatingPointError("non-finite braking rollout")
-        return Trajectory(states[0, :, :3], states[0, :, 3], states[0, :, 4], controls[0])
+        return trajectory_from_states(states[0], controls[0])
     except Exception:  # noqa: BLE001 - the fallback itself must not fail
         return _straight_braking(scene, vehicle, steps, decel)
 
@@ -533,7 +533,7 @@ class PDMClosedPlanner:
             trajectory = _straight_braking(scene, vehicle, cfg.trajectory_steps, cfg.emergency_decel)
         else:
             controls, states = track(state0, proposals.poses[selected][None], vehicle, cfg.lqr)
-            trajectory = Trajectory(states[0, :, :3], states[0, :, 3], states[0, :, 4], controls[0])
+            trajectory = trajectory_from_states(states[0], controls[0])
         timings["simulation"] += _ms(t)
         timings["total"] = _ms(t_start)
 
