@@ -1,0 +1,300 @@
+"""Training data for the learned predictor: multi-agent SUMO logs at 10 Hz (``interact datagen``).
+
+Each scenario is a suite scenario type (every type of ``interact.sim.scenarios.SUITES`` except the CI and demo
+selections) re-seeded with a seed from ``DATAGEN_SEED_BASE`` upwards, disjoint from every benchmark seed (the
+suites use seeds below 10 000; a test checks the disjointness). The ego drives in one of two ways, drawn per
+scenario:
+
+* ``sumo``: SUMO's own driver with varied parameters (speed factor, imperfection, lane-change eagerness), the
+  expert-run setting with more spread;
+* ``anchor``: the ego follows one of the planner's own anchors (``interact.planning.anchors``), a new one drawn
+  every ``replan_every`` steps, tracked by the closed-loop controller and placed in SUMO (``closed_loop``), so
+  SUMO's drivers react to intents like the ones the predictor will be conditioned on (cut-ins, braking,
+  speeding up).
+
+Every scenario becomes one ``interact.prediction.smart.data.TrafficLog`` shard (``train/`` or ``validation/``
+by a hash of the scenario's index, so the split is by scenario) and ``manifest.json`` lists every shard with its
+SHA-256, the configuration and the versions. The run is resumable: shards that exist are kept.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import hashlib
+import json
+import os
+import tempfile
+import traceback
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from interact.core.dynamics import center_xy, state_from_ego, trajectory_from_states
+from interact.core.timing import DT
+from interact.core.types import AgentType, Scene
+from interact.planning.interact_planner import InteractConfig, InteractPlanner, extend_plan
+from interact.planning.result import PlanResult
+from interact.prediction.smart.data import TrafficLog, map_polylines
+from interact.sim.behaviours import apply_behaviours, behaviour_modes
+from interact.sim.engine import EGO_ID, SumoEngine, closed_loop, route_edges
+from interact.sim.log import RunLog
+from interact.sim.scenarios import SUITES, ScenarioSpec, make_run, scenario_spec
+from interact.sim.sumo_map import road_map_from_net
+
+DATAGEN_SEED_BASE = 500_000
+"""First datagen seed; benchmark suites use seeds below this (checked by a test)."""
+DATAGEN_VERSION = 1
+EXCLUDED_SUITES = ("smoke", "demo")
+"""Selections of other suites' scenarios (CI and the demo), not scenario types of their own."""
+
+
+@dataclass(frozen=True)
+class DatagenConfig:
+    """What ``generate`` produces. Defaults: our choice, sized for a ~1 h CPU training run."""
+
+    scenarios: int = 400
+    """Number of scenarios (one shard each)."""
+    validation_fraction: float = 0.1
+    """Share of scenarios in ``validation/`` (by scenario)."""
+    anchor_fraction: float = 0.5
+    """Share of scenarios whose ego follows anchors; the rest use SUMO's driver with varied parameters."""
+    replan_every: int = 20
+    """Steps between two anchor draws of the anchor-following ego (2 s)."""
+    seed: int = 0
+    """Seed of the draws (ego mode, ego parameters, anchors); scenario seeds are DATAGEN_SEED_BASE + index."""
+    suites: tuple[str, ...] = ("lane-change",)
+    """Benchmark suites whose scenario types are re-seeded (round robin over their scenarios)."""
+    start: int = 0
+    """First scenario index (a later batch with other suites continues the index range of an earlier one)."""
+
+
+def scenario_templates(suites: tuple[str, ...]) -> tuple[ScenarioSpec, ...]:
+    """The scenarios of ``suites`` in order (selections such as ``smoke`` and ``demo`` are refused)."""
+    for name in suites:
+        if name not in SUITES or name in EXCLUDED_SUITES:
+            known = [n for n in SUITES if n not in EXCLUDED_SUITES]
+            raise ValueError(f"datagen suite {name!r} is not a scenario-type suite (known: {', '.join(known)})")
+    return tuple(spec for name in suites for spec in SUITES[name])
+
+
+def datagen_spec(index: int, suites: tuple[str, ...]) -> ScenarioSpec:
+    """Scenario ``index``: template ``index mod #templates`` of ``suites``, seed DATAGEN_SEED_BASE + index."""
+    templates = scenario_templates(suites)
+    template = templates[index % len(templates)]
+    return scenario_spec(replace(template.key, seed=DATAGEN_SEED_BASE + index))
+
+
+def split_of(index: int, validation_fraction: float) -> str:
+    """``"validation"`` or ``"train"``, from a hash of the index (stable, independent of the set size)."""
+    h = int.from_bytes(hashlib.sha256(f"interact-datagen-{index}".encode()).digest()[:8], "little")
+    return "validation" if h / 2**64 < validation_fraction else "train"
+
+
+# ---------------------------------------------------------------------------------------------- egos
+class AnchorFollower:
+    """A "planner" that follows one of INTERACT's anchors (no prediction-based refinement), drawing a new one
+    uniformly every ``replan_every`` steps: the ego's intents are the anchor set's (lane changes, speed
+    profiles), not the best plan's."""
+
+    name = "anchor-follower"
+
+    def __init__(self, seed: int, replan_every: int = 20):
+        self._planner = InteractPlanner(InteractConfig(use_refinement=False, seed=seed))
+        self._rng = np.random.default_rng(seed)
+        self._every = replan_every
+        self._plan: tuple[int, np.ndarray, np.ndarray] | None = None  # (start step, states, controls)
+
+    def plan(self, scene: Scene) -> PlanResult:
+        if self._plan is None or scene.timestep - self._plan[0] >= self._every:
+            result = self._planner.plan(scene)
+            if result.fell_back or len(result.anchors) == 0:
+                self._plan = (scene.timestep, _states_of(result), np.asarray(result.trajectory.controls))
+                return result
+            k = int(self._rng.integers(len(result.anchors)))
+            states = result.anchors[k]
+            path = _straight_continuation(states[:, :2])
+            cfg = self._planner.config
+            trajectory = extend_plan(states, _controls(states), path, cfg.output_steps + self._every,
+                                     scene.vehicle, cfg.lqr)
+            self._plan = (scene.timestep, _states_of_trajectory(trajectory), trajectory.controls)
+        start, states, controls = self._plan
+        offset = scene.timestep - start
+        steps = self._planner.config.output_steps
+        tail = states[offset:offset + steps + 1]
+        if len(tail) < steps + 1:  # past the stored plan (a fallback plan is only 8 s): hold its last state
+            tail = np.concatenate([tail, np.repeat(tail[-1:], steps + 1 - len(tail), axis=0)])
+        trajectory = trajectory_from_states(tail)
+        return PlanResult(trajectory, 0, tail[None, :41], tail[None, :41], None, {}, {})
+
+
+def _states_of(result: PlanResult) -> np.ndarray:
+    return _states_of_trajectory(result.trajectory)
+
+
+def _states_of_trajectory(trajectory) -> np.ndarray:
+    states = np.zeros((len(trajectory.poses), 7))
+    states[:, :3], states[:, 3], states[:, 4] = trajectory.poses, trajectory.speed, trajectory.acceleration
+    return states
+
+
+def _controls(states: np.ndarray) -> np.ndarray:
+    """Acceleration and steering rate (T, 2) from consecutive states (T+1, 7)."""
+    return np.stack([np.diff(states[:, 3]), np.diff(states[:, 5])], axis=-1) / DT
+
+
+def _straight_continuation(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A path polyline (xy, s): the anchor's positions, then 200 m straight on along its last heading."""
+    d = xy[-1] - xy[-2] if np.hypot(*(xy[-1] - xy[-2])) > 1e-6 else np.array([1.0, 0.0])
+    path = np.concatenate([xy, xy[-1] + 200.0 * d[None] / np.hypot(*d)])
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+    keep = np.concatenate([[True], np.diff(s) > 1e-6])
+    return path[keep], s[keep]
+
+
+def _traffic_from_runlog(log: RunLog, polylines) -> TrafficLog:
+    """A closed-loop ``RunLog`` as a ``TrafficLog``: the ego (rear-axle states -> centred box) in column 0."""
+    ego, tracks, vehicle = log.ego, log.agents, log.vehicle
+    centre = center_xy(ego, vehicle)
+    heading = ego[:, 2]
+    n = len(ego)
+
+    def col(e, a):
+        return np.concatenate([np.asarray(e)[:, None], np.asarray(a)[:n]], axis=1)
+
+    return TrafficLog(
+        col(centre[:, 0], tracks.x), col(centre[:, 1], tracks.y), col(heading, tracks.heading),
+        col(ego[:, 3] * np.cos(heading), tracks.vx), col(ego[:, 3] * np.sin(heading), tracks.vy),
+        np.concatenate([np.ones((n, 1), bool), tracks.valid[:n]], axis=1),
+        np.concatenate([[int(AgentType.VEHICLE)], tracks.types]).astype(np.int8),
+        np.concatenate([[vehicle.length], tracks.length]), np.concatenate([[vehicle.width], tracks.width]),
+        polylines, ego=0, scenario_id=log.scenario_id, seed=log.seed,
+    )
+
+
+def _sumo_ego_log(run, rng: np.random.Generator, polylines) -> TrafficLog:
+    """The scenario with SUMO's driver as the ego, its parameters drawn from ``rng``; every vehicle recorded."""
+    road = road_map_from_net(run.net_path)
+    start = state_from_ego(run.ego_start.state(road))
+    modes = behaviour_modes(run.traffic)
+    params = {"speed_factor": float(rng.uniform(0.75, 1.25)), "imperfection": float(rng.uniform(0.0, 0.8)),
+              "lc_speed_gain": float(rng.uniform(0.5, 5.0)), "lc_assertive": float(rng.uniform(0.5, 3.0))}
+    frames, egos = [], []
+    with SumoEngine(run.net_path, run.seed, run.sumo_options) as engine:
+        for spec in run.traffic:
+            engine.add_vehicle(spec)
+        engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id), start, run.vehicle, external=False)
+        traci = engine.traci
+        traci.vehicle.setSpeedFactor(EGO_ID, params["speed_factor"])
+        traci.vehicle.setImperfection(EGO_ID, params["imperfection"])
+        traci.vehicle.setParameter(EGO_ID, "laneChangeModel.lcSpeedGain", repr(params["lc_speed_gain"]))
+        traci.vehicle.setParameter(EGO_ID, "laneChangeModel.lcAssertive", repr(params["lc_assertive"]))
+        boxes = engine.step()
+        state = engine.ego_state(run.vehicle)
+        for _ in range(run.steps):
+            frames.append(boxes)
+            egos.append(state)
+            apply_behaviours(traci, state, run.vehicle, boxes, modes, DT)
+            boxes = engine.step()
+            if not engine.has_ego():
+                break
+            state = engine.ego_state(run.vehicle, state)
+        else:
+            frames.append(boxes)
+            egos.append(state)
+    columns: dict[str, int] = {}
+    for frame in frames:
+        for v in frame.ids:
+            columns.setdefault(v, len(columns) + 1)
+    n, a = len(frames), len(columns) + 1
+    series = {k: np.zeros((n, a)) for k in ("x", "y", "heading", "vx", "vy")}
+    valid = np.zeros((n, a), bool)
+    length, width = np.zeros(a), np.zeros(a)
+    ego = np.array(egos)
+    centre = center_xy(ego, run.vehicle)
+    series["x"][:, 0], series["y"][:, 0], series["heading"][:, 0] = centre[:, 0], centre[:, 1], ego[:, 2]
+    series["vx"][:, 0], series["vy"][:, 0] = ego[:, 3] * np.cos(ego[:, 2]), ego[:, 3] * np.sin(ego[:, 2])
+    valid[:, 0], length[0], width[0] = True, run.vehicle.length, run.vehicle.width
+    for t, frame in enumerate(frames):
+        cols = np.array([columns[v] for v in frame.ids], dtype=np.int64)
+        for k, arr in series.items():
+            arr[t, cols] = getattr(frame, k)
+        valid[t, cols] = True
+        length[cols], width[cols] = frame.length, frame.width
+    return TrafficLog(**series, valid=valid, types=np.full(a, int(AgentType.VEHICLE), np.int8), length=length,
+                      width=width, polylines=polylines, ego=0, scenario_id=run.scenario_id, seed=run.seed,
+                      metadata={"ego_params": params})
+
+
+def generate_one(index: int, out_dir: str | os.PathLike, config: DatagenConfig) -> dict:
+    """Scenario ``index`` -> its shard in ``out_dir/<split>/``; returns its manifest entry (existing shards are
+    kept and only hashed)."""
+    out_dir = Path(out_dir)
+    spec = datagen_spec(index, config.suites)
+    rng = np.random.default_rng([config.seed, index])
+    mode = "anchor" if rng.random() < config.anchor_fraction else "sumo"
+    split = split_of(index, config.validation_fraction)
+    path = out_dir / split / f"{index:05d}_{spec.id}_{mode}.npz"
+    if not path.exists():
+        with tempfile.TemporaryDirectory(prefix="interact-datagen-") as tmp:
+            run = make_run(spec, tmp)
+            polylines = map_polylines(road_map_from_net(run.net_path))
+            if mode == "anchor":
+                log = _traffic_from_runlog(closed_loop(run, AnchorFollower(int(rng.integers(2**31)),
+                                                                           config.replan_every), expert=False),
+                                           polylines)
+            else:
+                log = _sumo_ego_log(run, rng, polylines)
+        log = replace(log, metadata={**log.metadata, "ego_mode": mode, "index": index, "suite_id": spec.id})
+        log.save(path)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    return {"file": f"{split}/{path.name}", "sha256": digest, "split": split, "mode": mode, "scenario": spec.id,
+            "index": index}
+
+
+def _worker(args) -> dict:
+    index, out_dir, config = args
+    try:
+        return generate_one(index, out_dir, config)
+    except Exception:  # noqa: BLE001 - one failed scenario must not end the run; it is listed
+        return {"index": index, "error": traceback.format_exc()}
+
+
+def generate(out_dir: str | os.PathLike, config: DatagenConfig = DatagenConfig(), workers: int = 1,
+             progress: bool = True) -> dict:
+    """Write ``config.scenarios`` shards under ``out_dir`` and ``manifest.json``; returns the manifest."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenario_templates(config.suites)  # unknown suites fail before any work
+    jobs = [(i, str(out_dir), config) for i in range(config.start, config.start + config.scenarios)]
+    entries: list[dict] = []
+    bar = tqdm(total=len(jobs), desc="datagen", unit="scenario", disable=not progress)
+    if workers <= 1:
+        for job in jobs:
+            entries.append(_worker(job))
+            bar.update()
+    else:
+        ctx = __import__("multiprocessing").get_context("spawn")
+        with cf.ProcessPoolExecutor(workers, mp_context=ctx, max_tasks_per_child=8) as pool:
+            for entry in pool.map(_worker, jobs):
+                entries.append(entry)
+                bar.update()
+    bar.close()
+    manifest = {"format": "interact-datagen", "version": DATAGEN_VERSION, "seed_base": DATAGEN_SEED_BASE, "dt": DT,
+                "batches": [], "shards": [], "failed": []}
+    previous = out_dir / "manifest.json"
+    if previous.exists():  # a later batch: keep the earlier batches' entries
+        manifest = json.loads(previous.read_text())
+        if manifest.get("format") != "interact-datagen" or manifest.get("version") != DATAGEN_VERSION:
+            raise ValueError(f"{previous}: not an interact-datagen manifest of version {DATAGEN_VERSION}")
+    done = {e["index"] for e in entries}
+    manifest["batches"] = [*manifest["batches"], {**asdict(config), "suites": list(config.suites)}]
+    manifest["shards"] = sorted([e for e in manifest["shards"] if e["index"] not in done]
+                                + [e for e in entries if "error" not in e], key=lambda e: e["index"])
+    manifest["failed"] = sorted([e for e in manifest["failed"] if e["index"] not in done]
+                                + [e for e in entries if "error" in e], key=lambda e: e["index"])
+    tmp = out_dir / ".manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, out_dir / "manifest.json")
+    return manifest
