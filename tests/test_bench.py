@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import time
 
+import numpy as np
 import pytest
 
 from interact.bench.runner import FAILED, OK, read_results, run_benchmark
 from interact.planning.registry import make_planner
+from interact.sim.log import RunLog
 from interact.sim.metrics import MULTIPLICATIVE, WEIGHTS
 from interact.sim.scenarios import SUITES
 
@@ -31,6 +35,20 @@ class _Dying:
         os._exit(3)  # like a segfault in SUMO: the worker process is gone without a Python exception
 
 
+class _Killed:
+    name = "pdm-closed"
+
+    def plan(self, scene):
+        os.kill(os.getpid(), signal.SIGKILL)  # like the OOM killer
+
+
+class _Hanging:
+    name = "pdm-closed"
+
+    def plan(self, scene):
+        time.sleep(3600)
+
+
 # Module-level factories: the process pool pickles them by name.
 def raising_factory(name, predictor="cv", seed=0):
     return _Raising() if seed == FAILING_SEED else make_planner(name, predictor=predictor, seed=seed)
@@ -40,9 +58,17 @@ def dying_factory(name, predictor="cv", seed=0):
     return _Dying() if seed == FAILING_SEED else make_planner(name, predictor=predictor, seed=seed)
 
 
+def killed_factory(name, predictor="cv", seed=0):
+    return _Killed() if seed == FAILING_SEED else make_planner(name, predictor=predictor, seed=seed)
+
+
+def hanging_factory(name, predictor="cv", seed=0):
+    return _Hanging() if seed == FAILING_SEED else make_planner(name, predictor=predictor, seed=seed)
+
+
 def _comparable(rows):
-    """Rows without the timing columns (which differ from run to run)."""
-    return [{k: v for k, v in r.items() if not k.startswith(("timing_", "overhead_"))} for r in rows]
+    """Rows without the measured columns (timings, memory: they differ from run to run)."""
+    return [{k: v for k, v in r.items() if not k.startswith(("timing_", "overhead_", "worker_"))} for r in rows]
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +91,7 @@ def test_sequential_writes_every_output_and_term(sequential):
         assert row["suite"] == "smoke" and row["density"] in ("low", "medium") and row["fallbacks"] >= 0
         assert row["timing_wall_p50_ms"] <= row["timing_wall_p95_ms"] <= row["timing_wall_max_ms"]
         assert "timing_total_p95_ms" in row and "overhead_p95_ms" in row
+        assert 0 < row["worker_peak_rss_mb"] <= 1024  # the budget of one worker (ARCHITECTURE.md)
         assert (out / "logs" / "pdm-closed" / row["scenario_id"] / "run.json").exists()
     doc = json.loads((out / "summary.json").read_text())
     assert doc == json.loads(json.dumps(summary))
@@ -76,7 +103,9 @@ def test_sequential_writes_every_output_and_term(sequential):
     assert config["seeds"] == {s.id: s.key.seed for s in SUITES["smoke"][:2]}
     assert config["planners"]["pdm-closed"]["type"] == "PDMClosedPlanner"
     assert config["hardware"]["cpu_count"] == os.cpu_count()
-    assert not list((out / "tmp").iterdir())  # the scenario builds are cleaned up
+    assert config["executor"] == {"kind": "sequential", "ray_address": None, "timeout_s": 900.0}
+    assert doc["worker_peak_rss_mb"] == max(r["worker_peak_rss_mb"] for r in rows)
+    assert not (out / "tmp").exists()  # the scenario builds are cleaned up
 
 
 def test_pool_matches_sequential(sequential, tmp_path):
@@ -102,11 +131,49 @@ def test_raising_planner_fails_its_scenario_only(tmp_path):
     assert [f["scenario_id"] for f in summary["failures"]] == [bad["scenario_id"]]
 
 
-def test_killed_worker_costs_its_scenario_only(tmp_path):
-    run_benchmark(workers=2, out_dir=tmp_path, factory=dying_factory, **RUN)
+@pytest.mark.parametrize(("factory", "reason"), [(dying_factory, "exit code 3"), (killed_factory, "killed by SIGKILL")])
+def test_killed_worker_costs_its_scenario_only(sequential, tmp_path, factory, reason):
+    run_benchmark(workers=2, out_dir=tmp_path, factory=factory, **RUN)
     good, bad = read_results(tmp_path / "results.parquet")
-    assert good["status"] == OK and good["score"] > 0
-    assert bad["status"] == FAILED and bad["score"] == 0.0 and "worker process died" in bad["error"]
+    assert _comparable([good]) == _comparable(read_results(sequential[0] / "results.parquet"))[:1]
+    assert bad["status"] == FAILED and bad["score"] == 0.0
+    assert f"worker process died while running this task ({reason})" in bad["error"]
+    assert not (tmp_path / "tmp").exists()  # the dead worker's scenario build is removed too
+
+
+def test_timeout_kills_the_task_and_fails_its_row_only(sequential, tmp_path):
+    # The limit must exceed a healthy smoke task (a few seconds) with margin for a loaded machine.
+    t0 = time.monotonic()
+    run_benchmark(workers=2, out_dir=tmp_path, factory=hanging_factory, timeout=30.0, **RUN)
+    assert time.monotonic() - t0 < 120.0  # the hanging task did not run its hour
+    good, bad = read_results(tmp_path / "results.parquet")
+    assert _comparable([good]) == _comparable(read_results(sequential[0] / "results.parquet"))[:1]
+    assert bad["status"] == FAILED and bad["score"] == 0.0
+    assert bad["error"].startswith("timed out: still running after 30 s")
+
+
+def test_idm_row_is_the_expert_run(tmp_path):
+    summary = run_benchmark(workers=0, out_dir=tmp_path, **{**RUN, "planners": ["idm"], "limit": 1})
+    (row,) = read_results(tmp_path / "results.parquet")
+    assert row["status"] == OK and row["planner"] == "idm"
+    assert row["ego_progress_along_expert_route"] == pytest.approx(1.0)
+    assert row["no_ego_at_fault_collisions"] == 1.0 and row["score"] > 0.5
+    assert not any(k.startswith("timing_") for k in row)  # no planner ran
+    log = RunLog.load(tmp_path / "logs" / "idm" / row["scenario_id"])
+    np.testing.assert_array_equal(log.ego, log.expert)
+    assert log.agents.valid.shape[0] == log.ego.shape[0] and log.metadata["planner"] == "idm"
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["planners"]["idm"]["type"] == "sumo-driver"
+    assert summary["planners"]["idm"]["failed"] == 0
+
+
+@pytest.mark.parametrize("bad", [{"suites": ["no-such-suite"]}, {"planners": ["no-such-planner"]},
+                                      {"timeout": 0.0}, {"workers": -1}])
+def test_bad_badraises_before_writing_anything(tmp_path, bad):
+    out = tmp_path / "out"
+    with pytest.raises(ValueError):
+        run_benchmark(out_dir=out, **{**RUN, "workers": 0, **bad})
+    assert not out.exists()
 
 
 def test_resume_skips_finished_rows(tmp_path):

@@ -1,11 +1,14 @@
-"""The command line: plan, latency and demo, and clear errors for bad input."""
+"""The command line: plan, latency, demo, bench, scenarios and bench-sim, and clear errors for bad input."""
 
 import json
+import sys
 
 import pytest
 
 from interact.cli import main
+from interact.core.types import Scene
 from interact.scenes.synthetic import REFERENCE_SCENE_PATH
+from interact.sim.scenarios import SUITES
 
 
 def test_plan_json_has_the_documented_fields(capsys):
@@ -63,3 +66,74 @@ def test_plan_png(tmp_path, capsys):
     out = tmp_path / "bev.png"
     assert main(["plan", str(REFERENCE_SCENE_PATH), "--planner", "pdm-closed", "--png", str(out)]) == 0
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.parametrize("command", ["plan", "latency"])
+def test_idm_is_a_clear_error_outside_the_simulator(capsys, command):
+    argv = [command, str(REFERENCE_SCENE_PATH)] if command == "plan" else [command]
+    assert main([*argv, "--planner", "idm"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --planner idm:") and "interact bench" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--suite", "smoke", "--planner", "idm,nope"], "--planner: unknown nope (known: idm, interact, pdm-closed)"),
+    (["--suite", "nope", "--planner", "idm"], "unknown suite 'nope'"),
+    (["--suite", "smoke", "--planner", "idm", "--timeout", "0"], "timeout (0.0 s)"),
+])
+def test_bad_bench_request_is_one_clear_error_and_writes_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "out"
+    assert main(["bench", *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and message in err and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_bench_ray_without_ray_says_how_to_install(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` raises ImportError
+    assert main(["bench", "--suite", "smoke", "--planner", "idm", "--ray", "--out", str(tmp_path / "out")]) == 2
+    assert "pip install -e .[ray]" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_scenarios_list(capsys):
+    assert main(["scenarios", "list", "--suite", "smoke", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert [r["id"] for r in rows] == [s.id for s in SUITES["smoke"]]
+    assert rows[0] == {"suite": "smoke", "id": SUITES["smoke"][0].id, "type": "lane-change", "density": "low",
+                       "behaviour": "assertive", "goal_lanes": 1, "seed": 1001, "duration_s": 5.0}
+    assert main(["scenarios", "list"]) == 0
+    text = capsys.readouterr().out
+    assert text.splitlines()[0].split() == ["suite", "id", "type", "density", "behaviour", "seed", "duration"]
+    assert all(s.id in text for specs in SUITES.values() for s in specs)
+    assert main(["scenarios", "list", "--suite", "nope"]) == 2
+    assert "unknown suite 'nope'" in capsys.readouterr().err
+
+
+def test_scenarios_export_round_trip(tmp_path, capsys):
+    spec = SUITES["smoke"][2]
+    path = tmp_path / "first.json"
+    assert main(["scenarios", "export", spec.id, "-o", str(path)]) == 0
+    assert f"wrote {path}" in capsys.readouterr().out
+    scene = Scene.load(path).validate()
+    assert scene.metadata["scenario_id"] == spec.id and scene.timestep == 0
+    assert scene.agents.num > 0 and scene.agents.history_len == 21
+    assert scene.agents.valid[:, -1].all() and not scene.agents.valid[:, :-1].any()  # one step of history
+    assert scene.route.lane_ids[0] == spec.goal_lane and scene.route.goal_xy is not None
+    assert scene.ego.x == pytest.approx(spec.ego_start.position)  # the lane starts at x = 0
+    assert main(["plan", str(path), "--planner", "pdm-closed", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["trajectory"]["poses"]
+    assert main(["scenarios", "export", "not-an-id", "-o", str(tmp_path / "x.json")]) == 2
+    assert "scenario id 'not-an-id'" in capsys.readouterr().err
+
+
+def test_bench_sim_json_keys(capsys):
+    assert main(["bench-sim", "--vehicles", "8", "--steps", "10", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["vehicles"] == 8 and out["steps"] == 10 and out["agents_min"] == 8
+    for key in ("overhead_p50_ms", "overhead_p95_ms", "overhead_max_ms", "peak_rss_mb", "run_wall_s",
+                "run_cpu_ms_per_step"):
+        assert out[key] > 0
+    assert out["overhead_p50_ms"] <= out["overhead_p95_ms"] <= out["overhead_max_ms"]
+    assert out["budget_ms"] == 5.0
+    assert main(["bench-sim", "--vehicles", "0"]) == 2

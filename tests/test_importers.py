@@ -212,3 +212,87 @@ def test_av2_errors(tmp_path):
         import_av2(tmp_path)
     with pytest.raises(AV2ImportError, match="current_step 500 outside the recording"):
         import_av2(AV2_DIR, current_step=500)
+
+
+# ---------------------------------------------------------------------------------------------- goals, CLI
+def test_commonroad_goal_region(commonroad):
+    name, imported = commonroad
+    root = ET.parse(DATA / "commonroad" / name).getroot()
+    goal_xml = root.find("planningProblem/goalState")
+    refs = sorted(ref.get("ref") for ref in goal_xml.findall("position/lanelet"))
+    goal = imported.goal
+    assert list(goal.lane_ids) == refs and goal.xy is None
+    assert goal.steps == (int(goal_xml.find("time/intervalStart").text), int(goal_xml.find("time/intervalEnd").text))
+    velocity = goal_xml.find("velocity")
+    if velocity is None:
+        assert goal.speed is None
+    else:  # US101: arrive no faster than 8.6 m/s
+        assert goal.speed == (float(velocity.find("intervalStart").text), float(velocity.find("intervalEnd").text))
+
+
+def test_commonroad_reader_needs_no_protobuf(commonroad):
+    """commonroad-io pins protobuf 3.20; its protobuf reader breaks under the newer protobuf that ray installs, and
+    the XML files need only its XML reader."""
+    import sys
+
+    assert "commonroad.common.reader.file_reader_protobuf" not in sys.modules
+
+
+def test_av2_ego_acceleration_is_fitted_over_recent_steps(av2):
+    t = av2.scene.timestep
+    steps = np.arange(t - 4, t + 1)
+    slope = np.polyfit(steps * 0.1, av2.ego.speed[steps], 1)[0]
+    assert av2.scene.ego.acceleration == pytest.approx(slope)
+    # A one-step difference would start the ego at 3 m/s^2, beyond nuPlan's 2.40 m/s^2 comfort bound.
+    assert (av2.ego.speed[t] - av2.ego.speed[t - 1]) / 0.1 > 2.4 > av2.scene.ego.acceleration
+
+
+def test_cli_import_writes_the_scene(tmp_path, capsys):
+    pytest.importorskip("commonroad", reason="needs the [commonroad] extra (commonroad-io)")
+    from interact.cli import main
+    from interact.io.commonroad import import_commonroad
+
+    for source, path in (("commonroad", DATA / "commonroad" / "USA_US101-3_3_T-1.xml"), ("av2", AV2_DIR)):
+        out = tmp_path / f"{source}.json"
+        assert main(["import", source, str(path), "-o", str(out)]) == 0
+        assert f"wrote {out}" in capsys.readouterr().out
+        loaded = Scene.load(out)
+        if source == "commonroad":
+            assert_round_trip(import_commonroad(path).scene, tmp_path)
+            assert loaded.metadata["goal"]["lanelets"] == ["31"]
+        else:
+            assert loaded.timestep == 49 and loaded.metadata["source"] == "av2"
+    assert main(["import", "av2", str(AV2_DIR), "--step", "60", "-o", str(tmp_path / "later.json")]) == 0
+    assert Scene.load(tmp_path / "later.json").timestep == 60
+
+
+def test_cli_import_errors_exit_2(tmp_path, capsys):
+    pytest.importorskip("commonroad", reason="needs the [commonroad] extra (commonroad-io)")
+    from interact.cli import main
+
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<commonRoad commonRoadVersion='2020a'><lanelet")
+    problem = _edited_copy(tmp_path, "FRA_Anglet-1_1_T-1.xml", lambda r: r.remove(r.find("planningProblem")))
+    (tmp_path / "av2").mkdir()
+    (tmp_path / "av2" / "scenario_x.parquet").write_bytes(b"PAR1 truncated")
+    for src in AV2_DIR.glob("log_map_archive_*.json"):
+        shutil.copy(src, tmp_path / "av2" / src.name)
+    cases = [
+        (["commonroad", str(bad)], "bad.xml: malformed XML"),
+        (["commonroad", str(problem)], "has no planning problem"),
+        (["commonroad", str(DATA / "commonroad" / "USA_Peach-4_8_T-1.xml"), "--step", "3"],
+         "is not the planning problem's initial time step 0"),
+        (["av2", str(tmp_path / "av2")], "scenario_x.parquet: malformed parquet"),
+    ]
+    for args, message in cases:
+        assert main(["import", *args, "-o", str(tmp_path / "out.json")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("error: ") and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out.json").exists()
+
+
+def test_commonroad_both_format_versions_load(commonroad):
+    name, imported = commonroad
+    expected = "2018b" if name.startswith("USA_US101") else "2020a"  # per ../shared/data/README.md
+    assert ET.parse(DATA / "commonroad" / name).getroot().get("commonRoadVersion") == expected
+    assert imported.scene.metadata["format_version"] == expected

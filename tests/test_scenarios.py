@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from interact.core.dynamics import state_from_ego
+from interact.core.geometry import project_to_polyline
 from interact.core.types import VehicleParams
 from interact.sim.behaviours import (
     ASSERTIVE,
@@ -50,7 +51,8 @@ def test_ids_round_trip():
     assert SUITES["lane-change"][0].id == "lane-change-dl-oa-g1-s1"
     assert SUITES["smoke"][0].id == "lane-change-dl-oa-g1-s1001-t5"
     assert scenario_id(parse_scenario_id("lane-change-dh-oc-g2-s7")) == "lane-change-dh-oc-g2-s7"
-    for bad in ("lane-change-dx-oa-g1-s1", "merge-dl-oa-g1-s1", "lane-change-dl-oa-g3-s1", "lane-change-dl-oa"):
+    for bad in ("lane-change-dx-oa-g1-s1", "merge-dl-oa-g0-s1", "lane-change-dl-oa-g3-s1", "lane-change-dl-oa",
+                "roundabout-dl-oa-g0-s1"):
         with pytest.raises(ValueError, match="scenario id"):
             parse_scenario_id(bad)
 
@@ -96,7 +98,7 @@ def test_spawning_is_collision_free_with_gaps_of_the_density(density):
             front = np.array([f for _, f in intervals])
             gaps = rear[1:] - front[:-1]
             assert np.all((gaps >= MIN_GAP) & (gaps < d)), (spec.id, i, gaps)
-            assert rear.min() >= spec.traffic.start and front.max() <= spec.traffic.ends[i]
+            assert rear.min() >= spec.traffic[0].start and front.max() <= spec.traffic[0].ends[i]
         speeds = np.array([v.depart_speed for v in spawned.traffic] + [spawned.ego_speed])
         assert np.all((speeds >= 0) & (speeds <= spec.ego_start.speed))
         assert spawn_traffic(spec) == spawned  # deterministic per seed
@@ -204,3 +206,79 @@ def test_smoke_scenario_in_closed_loop_with_behaviours(tmp_path):
     assert len(log.ego) == spec.steps + 1
     terms = cls_score(log)
     assert 0.0 <= terms["score"] <= 1.0
+
+
+# ---------------------------------------------------------------------------------------------- the 15 s suites
+SPECIAL = ("merge", "unprotected-turn", "parked-vehicle", "jaywalker", "construction", "nominal")
+
+
+@pytest.mark.parametrize("suite", SPECIAL)
+def test_special_suites_have_ten_scenarios_with_parseable_ids(suite):
+    specs = SUITES[suite]
+    assert len(specs) == 10 and len({s.id for s in specs}) == 10
+    for spec in specs:
+        assert spec.key.type == suite and spec.key.duration == 15.0 and spec.steps == 150
+        assert parse_scenario_id(spec.id) == spec.key and scenario_spec(spec.id) == spec
+        assert spec.id.endswith(f"-s{spec.key.seed}")  # the type's default duration is not written
+    assert set(Counter(s.key.behaviour for s in specs)) == {"a", "c", "m"}
+    assert set(Counter(s.key.density for s in specs)) == ({"m", "h"} if suite == "merge" else {"l", "m", "h"})
+    others = {s.key.seed for name, group in SUITES.items() if name not in (suite, "demo") for s in group}
+    assert not {s.key.seed for s in specs} & others  # every suite has its own seeds
+    assert (len(specs[0].obstacle_ids) > 0) == (suite in ("parked-vehicle", "jaywalker", "construction"))
+    with pytest.raises(ValueError, match="goal_lanes"):
+        parse_scenario_id(f"{suite}-dl-oa-g{3}-s1")
+
+
+@pytest.mark.parametrize("suite", SPECIAL)
+def test_special_scenarios_spawn_collision_free_and_sumo_inserts_them(suite, tmp_path):
+    """Per lane: gaps of the density and inside the spawn range; parked vehicles clear of every platoon; SUMO
+    inserts every vehicle in the first step with its drawn speed; the goal route is a successor chain from the goal
+    lane to the goal point; the first scene validates strictly with the cones / pedestrians typed."""
+    from interact.core.types import AgentType
+
+    specs = SUITES[suite]
+    for spec in specs[:3]:  # one per density
+        spawned = spawn_traffic(spec)
+        assert spawn_traffic(spec) == spawned and len({v.id for v in spawned.traffic}) == len(spawned.traffic)
+        d = DENSITY_MAX_GAP[spec.key.density]
+        lanes: dict[str, list[tuple[float, float, bool]]] = {}
+        for v in spawned.traffic:
+            lane = f"{v.route[0]}_{v.depart_lane}"
+            lanes.setdefault(lane, []).append((v.depart_pos - v.vtype.length, v.depart_pos, v.parked))
+        p = spec.ego_start.position
+        lanes.setdefault(spec.ego_start.lane_id, []).append((p - VEHICLE.rear_length, p + VEHICLE.front_length, False))
+        for lane, intervals in lanes.items():
+            intervals.sort()
+            gaps = np.array([b[0] - a[1] for a, b in zip(intervals[:-1], intervals[1:], strict=True)])
+            assert np.all(gaps >= MIN_GAP), (spec.id, lane, gaps)
+            platoon = [i for i, (_, _, parked) in enumerate(intervals) if not parked]
+            inner = np.array([intervals[b][0] - intervals[a][1] for a, b in zip(platoon[:-1], platoon[1:], strict=True)
+                              if b == a + 1])
+            assert np.all(inner < d), (spec.id, lane, inner)
+        run = make_run(spec, tmp_path / spec.id)
+        road = road_map_from_net(run.net_path)
+        for a, b in zip(run.route_lanes[:-1], run.route_lanes[1:], strict=True):
+            assert b in road.lanes[a].successors
+        assert run.route_lanes[0] == spec.goal_lane
+        xy, arc = road.chain_polyline(run.route_lanes)
+        s_goal, lateral = project_to_polyline(np.asarray(run.goal_xy)[None], xy, arc)
+        assert abs(lateral[0]) < 0.05 and 0.0 < s_goal[0] < arc[-1]  # the goal lies on the route
+        with SumoEngine(run.net_path, run.seed) as engine:
+            for v in run.traffic:
+                engine.add_vehicle(v)
+            engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id),
+                           state_from_ego(run.ego_start.state(road)), run.vehicle)
+            boxes = engine.step()
+            assert set(boxes.ids) == {v.id for v in run.traffic}, spec.id
+            for v in run.traffic:
+                assert engine.vehicle_speed(v.id) == pytest.approx(v.depart_speed, abs=1e-6)
+    from interact.bench.scenario_tools import first_scene
+
+    scene = first_scene(specs[0]).validate()
+    types = dict(zip(scene.agents.ids, scene.agents.types.tolist(), strict=True))
+    for o in specs[0].statics:
+        assert types[o.id] == AgentType.STATIC
+    for p in specs[0].pedestrians:
+        assert types[p.id] == AgentType.PEDESTRIAN
+    for v in specs[0].parked:
+        assert types[v.id] == AgentType.VEHICLE

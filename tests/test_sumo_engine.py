@@ -1,5 +1,7 @@
 """The closed-loop SUMO engine: conversions, SUMO placement, a closed-loop smoke run, reactivity, determinism."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -167,3 +169,105 @@ def test_follower_reacts_to_the_placed_ego_cutting_in(net):
     assert np.diff(free).min() > -0.1  # nothing ahead in its lane: it never brakes
     assert np.diff(cut).min() < -0.5  # it brakes for the ego (> 5 m/s^2 at DT = 0.1 s) ...
     assert (free - cut).max() > 3.0  # ... and is clearly slower than without the cut-in
+
+
+# ---------------------------------------------------------------------------------------------- scripted objects, goal
+class RecordingConstantSpeed:
+    """Drives straight on at the start speed; keeps every scene it is given."""
+
+    name = "recording-constant-speed"
+
+    def __init__(self):
+        from interact.bench.sim_overhead import ConstantSpeedPlanner
+
+        self.inner, self.scenes = ConstantSpeedPlanner(), []
+
+    def plan(self, scene):
+        self.scenes.append(scene)
+        return self.inner.plan(scene)
+
+
+@pytest.fixture(scope="module")
+def road_net(tmp_path_factory):
+    from interact.sim.network import two_way_road
+
+    return build_network(two_way_road(), tmp_path_factory.mktemp("two_way"))
+
+
+def test_jaywalker_is_released_within_50_m_and_is_a_pedestrian(road_net):
+    from interact.core.types import AgentType
+    from interact.sim.objects import Jaywalker, StaticObject
+
+    walker = Jaywalker("walker", (120.0, -5.0), (120.0, 5.0))
+    cone = StaticObject("cone", 60.0, 1.75)
+    run = ScenarioRun(road_net, (), EgoStart("east_0", 20.0, 10.0), ("east_0",), 80, statics=(cone,),
+                      pedestrians=(walker,))
+    planner = RecordingConstantSpeed()
+    log = closed_loop(run, planner, expert=False)
+    params = VehicleParams()
+    centre_x = log.ego[:, 0] + params.rear_axle_to_center
+    col = log.agents.ids.index("walker")
+    moved = np.flatnonzero(log.agents.y[:, col] > -5.0 + 1e-9)
+    released = int(moved[0]) - 1  # released at step t, it has walked one step at t + 1
+    assert 120.0 - centre_x[released] <= 50.0 < 120.0 - centre_x[released - 1]
+    assert log.agents.y[-1, col] == pytest.approx(-5.0 + 1.3 * 0.1 * (len(log.ego) - 1 - released), abs=1e-6)
+    assert log.agents.types[col] == AgentType.PEDESTRIAN and log.agents.types[log.agents.ids.index("cone")] == \
+        AgentType.STATIC
+    scene = planner.scenes[-1].validate()
+    types = dict(zip(scene.agents.ids, scene.agents.types.tolist(), strict=True))
+    assert types == {"walker": AgentType.PEDESTRIAN, "cone": AgentType.STATIC}
+    assert scene.agents.vy[scene.agents.ids.index("walker"), -1] == pytest.approx(1.3)
+    # SUMO has the pedestrian where the script put it.
+    with SumoEngine(road_net) as engine:
+        from interact.sim.objects import SceneObjects
+
+        objects = SceneObjects(pedestrians=(walker,))
+        engine.add_objects(objects)
+        engine.step()
+        for t in range(5):
+            objects.update(engine.traci, np.array([100.0, -1.75]), t)
+            engine.step()
+        x, y = engine.traci.person.getPosition("walker")
+        assert (x, y) == pytest.approx((120.0, -5.0 + 1.3 * 0.1 * 5), abs=1e-6)
+
+
+def test_sumo_driver_brakes_for_the_crossing_jaywalker(road_net):
+    """The expert run: SUMO's driver as the ego stops for the pedestrian on its lane."""
+    from interact.sim.engine import expert_run
+    from interact.sim.objects import Jaywalker
+
+    walker = Jaywalker("walker", (80.0, -5.0), (80.0, 5.0))
+    run = ScenarioRun(road_net, (), EgoStart("east_0", 20.0, 13.0), ("east_0",), 80, pedestrians=(walker,))
+    states = expert_run(run, road_map_from_net(road_net))
+    assert states[:, 3].min() < 5.0  # it brakes hard for the walker in front of it
+
+
+def test_run_ends_early_at_the_goal(road_net):
+    from interact.sim.engine import expert_run
+
+    run = ScenarioRun(road_net, (), EgoStart("east_0", 20.0, 10.0), ("east_0",), 100, goal_xy=(100.0, -1.75))
+    log = closed_loop(run, RecordingConstantSpeed())
+    centre_x = log.ego[:, 0] + VehicleParams().rear_axle_to_center
+    step = log.metadata["goal_reached_step"]
+    assert step == len(log.ego) - 1 < 100  # the last logged step is the first at the goal
+    assert centre_x[-1] >= 100.0 - 0.1 > centre_x[-2]
+    expert = expert_run(run, road_map_from_net(road_net))
+    assert log.metadata["expert_goal_reached_step"] == len(expert) - 1 < 100
+    assert len(log.agents.valid) == len(log.ego)
+    # Without a goal it runs the whole duration.
+    free = closed_loop(dataclasses.replace(run, goal_xy=None, steps=30), RecordingConstantSpeed(), expert=False)
+    assert len(free.ego) == 31 and free.metadata["goal_reached_step"] is None
+
+
+def test_parked_vehicle_stays_and_sumo_overtakes_it_through_the_oncoming_lane(road_net):
+    from interact.sim.engine import expert_run
+
+    parked = VehicleSpec("parked", ("east",), 0, 80.0, 0.0, parked=True)
+    run = ScenarioRun(road_net, (parked,), EgoStart("east_0", 20.0, 10.0), ("east_0",), 150)
+    road = road_map_from_net(road_net)
+    states = expert_run(run, road)
+    assert states[-1, 0] > 100.0  # the expert got past it ...
+    assert states[:, 1].max() > 0.5  # ... through the oncoming lane (y > 0)
+    log = closed_loop(dataclasses.replace(run, steps=20), RecordingConstantSpeed(), expert=False)
+    col = log.agents.ids.index("parked")
+    assert np.ptp(log.agents.x[:, col]) == 0.0 and np.all(log.agents.speed[:, col] == 0.0)

@@ -22,6 +22,8 @@ from interact.sim.network import (
     lane_drop_highway,
     on_ramp_highway,
     two_way_road,
+    urban_grid,
+    work_zone_road,
 )
 from interact.sim.sumo_map import road_map_from_net
 
@@ -30,6 +32,9 @@ SPECS = {
     "on_ramp": on_ramp_highway(),
     "two_way": two_way_road(),
     "junction": four_way_junction(),
+    "priority_junction": four_way_junction(name="priority_junction", node_type="priority", major_arms=("w", "e")),
+    "work_zone": work_zone_road(),
+    "grid": urban_grid(),
 }
 
 
@@ -240,3 +245,44 @@ def test_opposite_found_by_topology_without_sumo_neigh(built, tmp_path):
     stripped.write_text("".join(ln for ln in path.read_text().splitlines(True) if "<neigh" not in ln))
     road = road_map_from_net(stripped)
     assert (road.lanes["east_0"].opposite, road.lanes["west_0"].opposite) == ("west_0", "east_0")
+
+
+def test_work_zone_lane_is_in_the_graph_but_closed_to_sumo_cars(built, maps):
+    road = maps["work_zone"]
+    assert road.follow("before_0", 1e3) == ["before_0", "zone_0", "after_0"]  # the map does not know the cones
+    assert (road.lanes["zone_0"].left, road.lanes["zone_1"].right) == ("zone_1", "zone_0")
+    assert road.metadata["closed_lanes"] == []
+    import sumolib
+
+    net = sumolib.net.readNet(str(built["work_zone"][1]))
+    assert not net.getLane("zone_0").allows("passenger") and net.getLane("zone_1").allows("passenger")
+
+
+def test_priority_junction_left_turn_yields_to_the_oncoming_main_road(built, maps):
+    road = maps["priority_junction"]
+    left = [k for k in _reachable(road, "w_in_0") if road.lanes[k].kind == LaneKind.DRIVING]
+    assert sorted(left) == ["e_out_0", "n_out_0", "s_out_0"]
+    import sumolib
+
+    net = sumolib.net.readNet(str(built["priority_junction"][1]), withInternal=True)
+    assert net.getNode("c").getType() == "priority"
+    # The main road goes first: the left turn (w -> n) must yield, the oncoming straight (e -> w) need not.
+    left_turn = net.getEdge("w_in").getOutgoing()[net.getEdge("n_out")]
+    assert left_turn and all(c.getState() == "m" for c in left_turn)
+    straight = net.getEdge("e_in").getOutgoing()[net.getEdge("w_out")][0]
+    assert straight.getState() == "M"
+
+
+def test_grid_has_four_traffic_light_junctions_and_connected_streets(built, maps):
+    spec, path = built["grid"]
+    road = maps["grid"]
+    assert sorted(road.metadata["area_junctions"]) == ["j11", "j12", "j21", "j22"]
+    import sumolib
+
+    net = sumolib.net.readNet(str(path))
+    assert sorted(tl.getID() for tl in net.getTrafficLights()) == ["j11", "j12", "j21", "j22"]
+    assert len(spec.edges) == 24
+    for edge in spec.edges:  # every street into a junction continues into the three others (no U-turn)
+        if edge.to_node in ("j11", "j12", "j21", "j22"):
+            reached = {k for k in _reachable(road, edge.lane_id(0)) if road.lanes[k].kind == LaneKind.DRIVING}
+            assert len(reached) == 3 and edge.lane_id(0).split("_")[0] not in {r.split("_")[1] for r in reached}

@@ -31,16 +31,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from interact.core.dynamics import center_xy, state_from_ego, trajectory_from_states
+from interact.core.dynamics import center_xy, trajectory_from_states
 from interact.core.timing import DT
 from interact.core.types import AgentType, Scene
 from interact.planning.interact_planner import InteractConfig, InteractPlanner, extend_plan
 from interact.planning.result import PlanResult
 from interact.prediction.smart.data import TrafficLog, map_polylines
-from interact.sim.behaviours import apply_behaviours, behaviour_modes
-from interact.sim.engine import EGO_ID, SumoEngine, closed_loop, route_edges
+from interact.sim.engine import EgoDriver, closed_loop, expert_log
 from interact.sim.log import RunLog
-from interact.sim.scenarios import SUITES, ScenarioSpec, make_run, scenario_spec
+from interact.sim.scenarios import SUITE_VERSION, SUITES, ScenarioSpec, make_run, scenario_spec
 from interact.sim.sumo_map import road_map_from_net
 
 DATAGEN_SEED_BASE = 500_000
@@ -173,60 +172,6 @@ def _traffic_from_runlog(log: RunLog, polylines) -> TrafficLog:
     )
 
 
-def _sumo_ego_log(run, rng: np.random.Generator, polylines) -> TrafficLog:
-    """The scenario with SUMO's driver as the ego, its parameters drawn from ``rng``; every vehicle recorded."""
-    road = road_map_from_net(run.net_path)
-    start = state_from_ego(run.ego_start.state(road))
-    modes = behaviour_modes(run.traffic)
-    params = {"speed_factor": float(rng.uniform(0.75, 1.25)), "imperfection": float(rng.uniform(0.0, 0.8)),
-              "lc_speed_gain": float(rng.uniform(0.5, 5.0)), "lc_assertive": float(rng.uniform(0.5, 3.0))}
-    frames, egos = [], []
-    with SumoEngine(run.net_path, run.seed, run.sumo_options) as engine:
-        for spec in run.traffic:
-            engine.add_vehicle(spec)
-        engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id), start, run.vehicle, external=False)
-        traci = engine.traci
-        traci.vehicle.setSpeedFactor(EGO_ID, params["speed_factor"])
-        traci.vehicle.setImperfection(EGO_ID, params["imperfection"])
-        traci.vehicle.setParameter(EGO_ID, "laneChangeModel.lcSpeedGain", repr(params["lc_speed_gain"]))
-        traci.vehicle.setParameter(EGO_ID, "laneChangeModel.lcAssertive", repr(params["lc_assertive"]))
-        boxes = engine.step()
-        state = engine.ego_state(run.vehicle)
-        for _ in range(run.steps):
-            frames.append(boxes)
-            egos.append(state)
-            apply_behaviours(traci, state, run.vehicle, boxes, modes, DT)
-            boxes = engine.step()
-            if not engine.has_ego():
-                break
-            state = engine.ego_state(run.vehicle, state)
-        else:
-            frames.append(boxes)
-            egos.append(state)
-    columns: dict[str, int] = {}
-    for frame in frames:
-        for v in frame.ids:
-            columns.setdefault(v, len(columns) + 1)
-    n, a = len(frames), len(columns) + 1
-    series = {k: np.zeros((n, a)) for k in ("x", "y", "heading", "vx", "vy")}
-    valid = np.zeros((n, a), bool)
-    length, width = np.zeros(a), np.zeros(a)
-    ego = np.array(egos)
-    centre = center_xy(ego, run.vehicle)
-    series["x"][:, 0], series["y"][:, 0], series["heading"][:, 0] = centre[:, 0], centre[:, 1], ego[:, 2]
-    series["vx"][:, 0], series["vy"][:, 0] = ego[:, 3] * np.cos(ego[:, 2]), ego[:, 3] * np.sin(ego[:, 2])
-    valid[:, 0], length[0], width[0] = True, run.vehicle.length, run.vehicle.width
-    for t, frame in enumerate(frames):
-        cols = np.array([columns[v] for v in frame.ids], dtype=np.int64)
-        for k, arr in series.items():
-            arr[t, cols] = getattr(frame, k)
-        valid[t, cols] = True
-        length[cols], width[cols] = frame.length, frame.width
-    return TrafficLog(**series, valid=valid, types=np.full(a, int(AgentType.VEHICLE), np.int8), length=length,
-                      width=width, polylines=polylines, ego=0, scenario_id=run.scenario_id, seed=run.seed,
-                      metadata={"ego_params": params})
-
-
 def generate_one(index: int, out_dir: str | os.PathLike, config: DatagenConfig) -> dict:
     """Scenario ``index`` -> its shard in ``out_dir/<split>/``; returns its manifest entry (existing shards are
     kept and only hashed)."""
@@ -238,14 +183,17 @@ def generate_one(index: int, out_dir: str | os.PathLike, config: DatagenConfig) 
     path = out_dir / split / f"{index:05d}_{spec.id}_{mode}.npz"
     if not path.exists():
         with tempfile.TemporaryDirectory(prefix="interact-datagen-") as tmp:
-            run = make_run(spec, tmp)
+            run = replace(make_run(spec, tmp), end_at_goal=False)  # training logs keep the full duration
             polylines = map_polylines(road_map_from_net(run.net_path))
             if mode == "anchor":
                 log = _traffic_from_runlog(closed_loop(run, AnchorFollower(int(rng.integers(2**31)),
                                                                            config.replan_every), expert=False),
                                            polylines)
             else:
-                log = _sumo_ego_log(run, rng, polylines)
+                driver = EgoDriver(float(rng.uniform(0.75, 1.25)), float(rng.uniform(0.0, 0.8)),
+                                   float(rng.uniform(0.5, 5.0)), float(rng.uniform(0.5, 3.0)))
+                log = replace(_traffic_from_runlog(expert_log(run, driver), polylines),
+                              metadata={"ego_driver": asdict(driver)})
         log = replace(log, metadata={**log.metadata, "ego_mode": mode, "index": index, "suite_id": spec.id})
         log.save(path)
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
@@ -289,7 +237,8 @@ def generate(out_dir: str | os.PathLike, config: DatagenConfig = DatagenConfig()
         if manifest.get("format") != "interact-datagen" or manifest.get("version") != DATAGEN_VERSION:
             raise ValueError(f"{previous}: not an interact-datagen manifest of version {DATAGEN_VERSION}")
     done = {e["index"] for e in entries}
-    manifest["batches"] = [*manifest["batches"], {**asdict(config), "suites": list(config.suites)}]
+    manifest["batches"] = [*manifest["batches"], {**asdict(config), "suites": list(config.suites),
+                                                    "suite_version": SUITE_VERSION}]
     manifest["shards"] = sorted([e for e in manifest["shards"] if e["index"] not in done]
                                 + [e for e in entries if "error" not in e], key=lambda e: e["index"])
     manifest["failed"] = sorted([e for e in manifest["failed"] if e["index"] not in done]

@@ -4,47 +4,54 @@ process pool, with fault isolation, resume and atomically written results.
 One task is one scenario run by one planner: build the scenario (``interact.sim.scenarios.make_run``) in a
 temporary directory under the output, run it in closed loop (``interact.sim.engine.closed_loop``), score it
 (``interact.sim.metrics.cls_score``; interPlan's lane-change-to-goal term on ``lane-change`` scenarios, which
-the ``smoke`` suite consists of too), save its run log and return one flat row. Outputs in ``out_dir``:
+the ``smoke`` suite consists of too), save its run log and return one flat row. In ``mode`` nonreactive the agents
+replay the scenario's expert run instead (``interact.sim.replay.nonreactive_loop``); a recorded suite
+``commonroad:DIR`` / ``av2:DIR`` imports each recording and replays it (``interact.sim.replay.log_replay``),
+reporting ``goal_reached`` beside the score. Outputs in ``out_dir``:
 
-* ``results.parquet``: one row per scenario x planner: id, suite, type, density, behaviour, seed, planner, every
+* ``results.parquet``: one row per scenario x planner: id, suite, type, density, behaviour, seed, planner, mode, every
   metric term and the score, the planner's per-stage step timing (``timing_<stage>_{p50,p95,max}_ms``; stage
-  ``wall`` is the wall time of the whole ``plan`` call), the simulation overhead, the fallback count, the status
-  (``ok`` / ``failed``) and the error traceback. A failed task scores 0 and its terms are null, never dropped.
+  ``wall`` is the wall time of the whole ``plan`` call), the simulation overhead, the worker's peak memory
+  (``worker_peak_rss_mb``), the fallback count, the status (``ok`` / ``failed``) and the error traceback. A failed
+  task scores 0 and its terms are null, never dropped.
 * ``summary.json``: per planner the mean score (failures count as 0) and per-term means (over the ok rows),
-  overall and per suite, density and behaviour, plus the list of failures.
+  overall and per suite, density and behaviour, plus the list of failures and the largest worker peak memory.
 * ``config.json``: the resolved planner configs, suites and ``SUITE_VERSION``, seeds, versions and hardware.
 * ``logs/<planner>/<scenario_id>/run.{json,npz}``: the run log of each ok task (``interact.sim.log``).
 
 The three result files are rewritten atomically (temporary file + ``os.replace``) after every finished task, so
 an interrupted benchmark leaves consistent files that ``resume=True`` continues from.
 
-Isolation: libsumo is one global simulation per process, so a worker process runs one task at a time, and (where
-``ProcessPoolExecutor`` supports it, Python >= 3.11) each worker process runs a single task, so that a SUMO left
-broken by a crash cannot poison the next task. An exception in a task becomes a failed row. A worker process
-that dies (a segfault in SUMO, the OOM killer) breaks the whole pool and with it every task in flight: those are
-re-run one by one, each alone in a fresh pool, and only a task that kills its worker again is recorded as failed.
+Isolation: libsumo is one global simulation per process, so every task runs in a fresh worker process of its own
+(spawned; on Ray, a fresh Ray worker per task), and a SUMO left broken by a crash cannot poison the next task. An
+exception in a task becomes a failed row; so does a worker process that dies (a segfault in SUMO, the OOM killer)
+or that is killed because its task ran past the timeout: each costs its own task only. Every row also records
+the peak resident memory of the process that ran it (``worker_peak_rss_mb``).
 """
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import json
 import multiprocessing
+import multiprocessing.connection as mp_connection
 import os
 import platform
-import sys
+import resource
+import shutil
+import signal
 import tempfile
 import time
 import traceback
 from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, is_dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from interact import __version__
-from interact.planning.registry import make_planner
+from interact.planning.registry import SUMO_DRIVER, make_planner
 from interact.planning.result import Planner, PlanResult
 from interact.sim.behaviours import BEHAVIOUR_CODES
 from interact.sim.scenarios import DENSITY_NAMES, SUITE_VERSION, SUITES, ScenarioSpec, make_run
@@ -57,11 +64,19 @@ OK, FAILED = "ok", "failed"
 LANE_CHANGE_TYPES = ("lane-change",)
 """Scenario types scored with interPlan's lane_changes_to_goal term."""
 
-IDENTITY_COLUMNS = ("scenario_id", "suite", "type", "density", "behaviour", "seed", "planner")
-"""The columns that name a row; the remaining columns are metrics, timings (``timing_*``, ``overhead_*``),
-``fallbacks``, ``status`` and ``error``."""
+REACTIVE, NONREACTIVE = "reactive", "nonreactive"
+MODES = (REACTIVE, NONREACTIVE)
+"""Agent modes (``run_benchmark``'s ``mode``): SUMO's drivers react to the ego (closed_loop), or every agent
+replays the expert run (``interact.sim.replay.nonreactive_loop``). Recorded suites always replay their log."""
+RECORDED_KINDS = ("commonroad", "av2")
+"""Recorded suites ``KIND:DIR`` (``recorded_scenarios``): each CommonRoad XML file / AV2 scenario folder in DIR
+is one scenario, run in log replay (``interact.sim.replay``)."""
+
+IDENTITY_COLUMNS = ("scenario_id", "suite", "type", "density", "behaviour", "seed", "planner", "mode")
+"""The columns that name a row; the remaining columns are metrics, measurements (``timing_*``, ``overhead_*``,
+``worker_*``), ``fallbacks``, ``status`` and ``error``."""
 _NON_METRIC = (*IDENTITY_COLUMNS, "fallbacks", "status", "error")
-_TIMING_PREFIXES = ("timing_", "overhead_")
+_TIMING_PREFIXES = ("timing_", "overhead_", "worker_")  # measured, not scored: they differ from run to run
 
 
 @dataclass(frozen=True)
@@ -75,6 +90,9 @@ class Task:
     predictor: str
     out_dir: str
     factory: PlannerFactory = make_planner
+    mode: str = REACTIVE
+    recording: str | None = None
+    """The CommonRoad file / AV2 folder of a recorded suite's scenario; None for the SUMO suites."""
 
     @property
     def key(self) -> tuple[str, str]:
@@ -114,10 +132,33 @@ def _spec(suite: str, scenario_id: str) -> ScenarioSpec:
 
 
 def _identity(task: Task) -> dict[str, Any]:
+    if task.recording is not None:  # recorded traffic: no density or behaviour to draw, the agents replay
+        return {"scenario_id": task.scenario_id, "suite": task.suite, "type": task.suite.partition(":")[0],
+                "density": "recorded", "behaviour": "replay", "seed": 0, "planner": task.planner,
+                "mode": NONREACTIVE}
     key = _spec(task.suite, task.scenario_id).key
     return {"scenario_id": task.scenario_id, "suite": task.suite, "type": key.type,
             "density": DENSITY_NAMES[key.density], "behaviour": BEHAVIOUR_CODES[key.behaviour], "seed": key.seed,
-            "planner": task.planner}
+            "planner": task.planner, "mode": task.mode}
+
+
+def _seed(task: Task) -> int:
+    return 0 if task.recording is not None else _spec(task.suite, task.scenario_id).key.seed
+
+
+def _replay_log(task: Task, planner: Planner):
+    """The log-replay ``RunLog`` of a recorded suite's task."""
+    from interact.sim.replay import log_replay, replay_from_import
+
+    if task.suite.partition(":")[0] == "commonroad":
+        from interact.io.commonroad import import_commonroad
+
+        imported = import_commonroad(task.recording)
+    else:
+        from interact.io.av2 import import_av2
+
+        imported = import_av2(task.recording)
+    return log_replay(replay_from_import(imported, task.scenario_id), planner)
 
 
 def failed_row(task: Task, error: str) -> dict[str, Any]:
@@ -128,20 +169,35 @@ def failed_row(task: Task, error: str) -> dict[str, Any]:
 def run_task(task: Task) -> dict[str, Any]:
     """Run one task (module docstring) and return its row; any exception becomes a failed row."""
     # Imported here so that a spawned worker pays for the engine only when it runs a task.
-    from interact.sim.engine import closed_loop
+    from interact.sim.engine import closed_loop, expert_log
     from interact.sim.metrics import cls_score
+    from interact.sim.replay import goal_reached, nonreactive_loop
 
     try:
-        spec = _spec(task.suite, task.scenario_id)
-        planner = _TimedPlanner(task.factory(task.planner, predictor=task.predictor, seed=spec.key.seed))
-        tmp_root = Path(task.out_dir) / "tmp"
-        tmp_root.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=tmp_root) as tmp:
-            log = closed_loop(make_run(spec, tmp), planner)
+        # SUMO's own driver (SUMO_DRIVER) is no planner: its run is the expert run, without planner timings.
+        planner = None if task.planner == SUMO_DRIVER else _TimedPlanner(
+            task.factory(task.planner, predictor=task.predictor, seed=_seed(task)))
+        if task.recording is not None:
+            log, lane_changes, obstacles, kind = _replay_log(task, planner), False, (), ""
+        else:
+            spec = _spec(task.suite, task.scenario_id)
+            tmp_root = Path(task.out_dir) / "tmp"
+            tmp_root.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=tmp_root) as tmp:
+                run = make_run(spec, tmp)
+                # The expert run is the same in both modes: its agents are the ones a non-reactive run replays.
+                log = (expert_log(run) if planner is None else
+                       nonreactive_loop(run, planner) if task.mode == NONREACTIVE else closed_loop(run, planner))
+            lane_changes = spec.key.type in LANE_CHANGE_TYPES
+            # interPlan's "passes the obstacle" term and multiplicative set on the obstacle types.
+            obstacles, kind = spec.obstacle_ids, spec.key.type
         log.save(Path(task.out_dir) / "logs" / task.planner / task.scenario_id)
-        scores = cls_score(log, lane_changes=spec.key.type in LANE_CHANGE_TYPES)
+        scores = cls_score(log, lane_changes=lane_changes, obstacles=obstacles, scenario_type=kind)
+        goal = goal_reached(log)  # recorded scenes: reported beside the score, not part of it
+        if goal is not None:
+            scores["goal_reached"] = goal.score
         overhead = log.metadata.get("overhead_ms", {})
-        return {**_identity(task), **scores, **planner.columns(),
+        return {**_identity(task), **scores, **(planner.columns() if planner else {}),
                 **{f"overhead_{k}_ms": float(v) for k, v in overhead.items()},
                 "fallbacks": int(log.metadata.get("fallbacks", 0)), "status": OK, "error": None}
     except Exception:
@@ -218,7 +274,9 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
         planners[planner] = doc
     failures = [{"scenario_id": r["scenario_id"], "planner": r["planner"], "error": r["error"]}
                 for r in rows if r["status"] != OK]
-    return {"suite_version": SUITE_VERSION, "planners": planners, "failures": failures}
+    peaks = [r["worker_peak_rss_mb"] for r in rows if r.get("worker_peak_rss_mb") is not None]
+    return {"suite_version": SUITE_VERSION, "planners": planners, "failures": failures,
+            "worker_peak_rss_mb": max(peaks, default=None)}
 
 
 def _plain(value: Any) -> Any:
@@ -235,13 +293,15 @@ def _plain(value: Any) -> Any:
 def _planner_config(factory: PlannerFactory, name: str, predictor: str) -> Any:
     """The planner's resolved config (its ``config`` dataclass) or, if it has none, its type name; the seed in it is
     the factory's default; each scenario's planner gets the scenario's seed (``config.json`` ``seeds``)."""
+    if name == SUMO_DRIVER:
+        return {"type": "sumo-driver", "config": "SUMO's own driver as the ego: the expert run of each scenario"}
     planner = factory(name, predictor=predictor, seed=0)
     config = getattr(planner, "config", None)
     return {"type": type(planner).__name__, "config": asdict(config) if is_dataclass(config) else config}
 
 
 def make_config(suites: list[str], planners: list[str], predictor: str, tasks: list[Task], workers: int,
-                limit: int | None, factory: PlannerFactory) -> dict[str, Any]:
+                limit: int | None, factory: PlannerFactory, mode: str = REACTIVE) -> dict[str, Any]:
     """``config.json`` (module docstring)."""
     import scipy
     import sumo
@@ -250,9 +310,11 @@ def make_config(suites: list[str], planners: list[str], predictor: str, tasks: l
         "interact_version": __version__,
         "suites": suites, "suite_version": SUITE_VERSION, "limit": limit,
         "scenarios": {s: sorted({t.scenario_id for t in tasks if t.suite == s}) for s in suites},
-        "seeds": {t.scenario_id: _spec(t.suite, t.scenario_id).key.seed for t in tasks},
+        "seeds": {t.scenario_id: _seed(t) for t in tasks},
         "planners": {p: _planner_config(factory, p, predictor) for p in planners},
         "predictor": predictor, "workers": workers,
+        # Rows of recorded suites say nonreactive whatever the mode: recorded agents can only replay.
+        "mode": mode,
         "versions": {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
                      "sumo": getattr(sumo, "__version__", None)},
         "hardware": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
@@ -261,96 +323,213 @@ def make_config(suites: list[str], planners: list[str], predictor: str, tasks: l
 
 
 # ---------------------------------------------------------------------------------------------- execution
-def _pool(workers: int) -> cf.ProcessPoolExecutor:
-    # spawn: a fresh interpreter per worker (no forked libsumo / numba / torch state).
-    kwargs: dict[str, Any] = {"max_workers": workers, "mp_context": multiprocessing.get_context("spawn")}
-    if sys.version_info >= (3, 11):
-        kwargs["max_tasks_per_child"] = 1
-    return cf.ProcessPoolExecutor(**kwargs)
+DEFAULT_TIMEOUT_S = 900.0
+"""Wall-time limit [s] of one task in a worker process (``run_benchmark``'s ``timeout``): a 20 s lane change takes
+about 10 s with INTERACT on this machine, so only a hung task reaches it."""
 
 
-def _run_pool(tasks: list[Task], workers: int, done: Callable[[dict[str, Any]], None]) -> None:
-    """Run ``tasks`` with at most ``workers`` in flight; ``done(row)`` for each (module docstring: a worker that
-    dies costs only its own task, found by re-running the tasks of a broken pool alone)."""
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far [MB] (``ru_maxrss`` is in KiB on Linux)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def run_measured(task: Task) -> dict[str, Any]:
+    """``run_task``'s row plus ``worker_peak_rss_mb``, the peak resident memory [MB] of the process that ran it: a
+    worker process runs one task, so this is the task's own peak (with ``workers=0``, the benchmark process's)."""
+    row = run_task(task)
+    row["worker_peak_rss_mb"] = peak_rss_mb()
+    return row
+
+
+def _worker(task: Task, conn: Connection) -> None:
+    """Body of a worker process: run ``task`` and send its row to the parent."""
+    conn.send(run_measured(task))
+    conn.close()
+
+
+def died_reason(detail: str) -> str:
+    """The error of a task whose worker process died."""
+    return f"worker process died while running this task ({detail})"
+
+
+def timeout_reason(timeout: float) -> str:
+    """The error of a task that ran past ``timeout`` [s] and was killed."""
+    return f"timed out: still running after {timeout:g} s (timeout), its worker process was killed"
+
+
+def _exit_detail(exitcode: int | None) -> str:
+    if exitcode is not None and exitcode < 0:
+        try:
+            return f"killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            return f"killed by signal {-exitcode}"
+    return f"exit code {exitcode}"
+
+
+@dataclass(frozen=True)
+class _Running:
+    """A task running in its worker ``process``; its row arrives on ``conn``; killed at ``deadline`` (monotonic
+    clock [s])."""
+
+    task: Task
+    process: multiprocessing.process.BaseProcess
+    conn: Connection
+    deadline: float
+
+
+def _run_pool(tasks: list[Task], workers: int, done: Callable[[dict[str, Any]], None],
+              timeout: float = DEFAULT_TIMEOUT_S) -> None:
+    """Run each task in a fresh worker process, at most ``workers`` at a time; ``done(row)`` for each as it ends.
+
+    A fresh process per task (spawned: no forked libsumo / numba / torch state) means a SUMO left broken by one
+    task cannot poison the next. A worker that dies without sending its row (a segfault in SUMO, the OOM killer)
+    or still runs after ``timeout`` [s] (it is then killed) gives its task a failed row that says so; the other
+    tasks never notice.
+    """
+    ctx = multiprocessing.get_context("spawn")
     queue = list(tasks)
-    while queue:
-        in_flight: dict[cf.Future, Task] = {}
-        broken: list[Task] = []
-        pool = _pool(workers)
-        try:
-            while (queue or in_flight) and not broken:
-                # Submit no more than the pool can run, so that a breaking pool takes only running tasks with it.
-                while queue and len(in_flight) < workers:
-                    future = pool.submit(run_task, queue[0])  # pop only once submitted: submit may raise
-                    in_flight[future] = queue.pop(0)
-                finished, _ = cf.wait(in_flight, return_when=cf.FIRST_COMPLETED)
-                for future in finished:
-                    task = in_flight.pop(future)
-                    try:
-                        row = future.result()
-                    except cf.process.BrokenProcessPool:
-                        broken.append(task)
-                        continue
-                    done(row)
-        except cf.process.BrokenProcessPool:
-            pass  # submit found the pool broken: the tasks in flight are handled below, the queue is intact
-        finally:
-            pool.shutdown(wait=True, cancel_futures=True)
-        # A broken pool fails every task in flight, not only the one whose worker died: run each alone.
-        for task in [*broken, *in_flight.values()]:
-            done(_run_alone(task))
+    running: list[_Running] = []
+    rows: dict[tuple[str, str], dict[str, Any]] = {}  # rows received from processes that have not exited yet
+    closed: set[tuple[str, str]] = set()  # tasks whose pipe is at its end (row received or the worker gone)
+
+    def receive(r: _Running) -> None:
+        if r.task.key not in closed and r.conn.poll():
+            try:
+                rows[r.task.key] = r.conn.recv()
+            except EOFError:
+                pass  # the worker ended without a row
+            closed.add(r.task.key)
+
+    def finish(r: _Running, row: dict[str, Any]) -> None:
+        r.conn.close()
+        running.remove(r)
+        closed.discard(r.task.key)
+        rows.pop(r.task.key, None)
+        done(row)
+
+    try:
+        while queue or running:
+            while queue and len(running) < workers:
+                task = queue.pop(0)
+                conn, child_conn = ctx.Pipe(duplex=False)
+                process = ctx.Process(target=_worker, args=(task, child_conn), name=f"bench {task.scenario_id}")
+                process.start()
+                child_conn.close()  # the worker holds the sending end: EOF here once it is gone
+                running.append(_Running(task, process, conn, time.monotonic() + timeout))
+            waiting = [r.conn for r in running if r.task.key not in closed] + [r.process.sentinel for r in running]
+            mp_connection.wait(waiting, timeout=max(0.0, min(r.deadline for r in running) - time.monotonic()))
+            for r in list(running):
+                receive(r)
+                if not r.process.is_alive():
+                    r.process.join()
+                    receive(r)  # a row sent just before the exit
+                    row = rows.get(r.task.key) or failed_row(r.task, died_reason(_exit_detail(r.process.exitcode)))
+                    finish(r, row)
+                elif time.monotonic() >= r.deadline:
+                    r.process.kill()
+                    r.process.join()
+                    # A row that came before the deadline counts (the worker hung on its way out).
+                    finish(r, rows.get(r.task.key) or failed_row(r.task, timeout_reason(timeout)))
+    finally:
+        for r in running:  # an interrupted benchmark leaves no workers behind
+            r.process.kill()
+            r.process.join()
+            r.conn.close()
 
 
-def _run_alone(task: Task) -> dict[str, Any]:
-    """Run ``task`` alone in a fresh one-worker pool; if its worker dies, a failed row that says so."""
-    with _pool(1) as pool:
-        try:
-            return pool.submit(run_task, task).result()
-        except cf.process.BrokenProcessPool as exc:
-            return failed_row(task, f"worker process died while running this task ({type(exc).__name__}: {exc})")
+def recorded_scenarios(suite: str) -> list[tuple[str, Path]]:
+    """The (scenario id, path) of each scenario of a recorded suite ``KIND:DIR`` (``RECORDED_KINDS``), by id:
+    ``commonroad:DIR`` every ``*.xml`` in DIR (id: the file's stem), ``av2:DIR`` every folder in DIR holding a
+    ``scenario_*.parquet`` (id: the folder's name; DIR itself if it is one). ``ValueError`` if there are none."""
+    kind, _, folder = suite.partition(":")
+    if kind not in RECORDED_KINDS or not folder:
+        raise ValueError(f"unknown suite {suite!r} (known: {', '.join(SUITES)}, "
+                         f"{', '.join(k + ':DIR' for k in RECORDED_KINDS)})")
+    root = Path(folder)
+    if not root.is_dir():
+        raise ValueError(f"suite {suite!r}: {root} is not a directory")
+    if kind == "commonroad":
+        found = [(path.stem, path) for path in root.glob("*.xml")]
+    else:
+        dirs = [root] if any(root.glob("scenario_*.parquet")) else [
+            d for d in root.iterdir() if d.is_dir() and any(d.glob("scenario_*.parquet"))]
+        found = [(d.name, d) for d in dirs]
+    if not found:
+        what = "*.xml files" if kind == "commonroad" else "scenario folders (with a scenario_*.parquet)"
+        raise ValueError(f"suite {suite!r}: no {what} in {root}")
+    return sorted(found)
 
 
 def _tasks(suites: list[str], planners: list[str], predictor: str, out_dir: Path, limit: int | None,
-           factory: PlannerFactory) -> list[Task]:
+           factory: PlannerFactory, mode: str = REACTIVE) -> list[Task]:
     tasks: dict[tuple[str, str], Task] = {}
     for suite in suites:
-        if suite not in SUITES:
-            raise ValueError(f"unknown suite {suite!r} (known: {', '.join(SUITES)})")
-        for spec in SUITES[suite][:limit]:
+        if suite in SUITES:
+            scenarios = [(spec.id, None) for spec in SUITES[suite][:limit]]
+        else:
+            scenarios = [(sid, str(path)) for sid, path in recorded_scenarios(suite)[:limit]]
+            if SUMO_DRIVER in planners:
+                raise ValueError(f"planner {SUMO_DRIVER!r} is SUMO's driver: suite {suite!r} is recorded traffic "
+                                 "without SUMO (its recorded ego is the progress reference)")
+        for scenario_id, recording in scenarios:
             for planner in planners:
                 # A scenario in two suites runs once (under the first suite named).
-                tasks.setdefault((spec.id, planner), Task(suite, spec.id, planner, predictor, str(out_dir), factory))
+                tasks.setdefault((scenario_id, planner), Task(suite, scenario_id, planner, predictor, str(out_dir),
+                                                              factory, mode, recording))
     return list(tasks.values())
 
 
 def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.PathLike, predictor: str = "cv",
                   workers: int | None = None, limit: int | None = None, resume: bool = False, progress: bool = True,
-                  factory: PlannerFactory = make_planner) -> dict[str, Any]:
+                  factory: PlannerFactory = make_planner, timeout: float = DEFAULT_TIMEOUT_S,
+                  ray_address: str | None = None, mode: str = REACTIVE) -> dict[str, Any]:
     """Run every scenario of ``suites`` (the first ``limit`` of each) with every planner; write the outputs to
     ``out_dir`` (module docstring) and return the summary.
 
-    ``workers``: processes of the local pool (default ``os.cpu_count()``); 0 runs the tasks sequentially in this
-    process (no isolation from a crashing SUMO: for debugging and tests). ``resume``: keep the ok rows of a
-    previous ``results.parquet`` in ``out_dir`` and run only the other tasks (failed ones again). ``factory``
-    builds the planners (``PlannerFactory``; the seam for test planners). The results describe exactly the
-    requested tasks: rows of earlier runs outside them are not kept.
+    ``workers``: processes of the local pool (default ``os.cpu_count()``), one fresh process per task (``_run_pool``);
+    0 runs the tasks sequentially in this process (no isolation from a crashing SUMO and no timeout: for debugging
+    and tests). ``timeout`` [s]: a task still running after it is killed and recorded as failed. ``ray_address``:
+    run the tasks on Ray instead (``interact.bench.ray_runner``; ``"local"`` starts a local instance with
+    ``workers`` CPUs), with the same rows. ``resume``: keep the ok rows of a previous ``results.parquet`` in
+    ``out_dir`` and run only the other tasks (failed ones again). ``factory`` builds the planners
+    (``PlannerFactory``; the seam for test planners); the planner ``SUMO_DRIVER`` is SUMO's own driver, never
+    built. The results describe exactly the requested tasks: rows of earlier runs outside them are not kept.
+    ``mode`` (``MODES``): reactive SUMO agents or non-reactive ones that replay the expert run; suites ``KIND:DIR``
+    (``recorded_scenarios``) are recorded traffic, always replayed. Each row and ``config.json`` record the mode.
+
+    Bad arguments (an unknown suite or planner, ``workers`` < 0, ``timeout`` <= 0, Ray not installed) raise
+    ``ValueError`` before anything is written; a benchmark that fails before its first row leaves no ``out_dir``
+    it created, and none leaves its scenario builds (``out_dir/tmp``) behind.
     """
     from tqdm import tqdm
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     workers = (os.cpu_count() or 1) if workers is None else workers
-    tasks = _tasks(suites, planners, predictor, out, limit, factory)
+    if workers < 0 or not timeout > 0:
+        raise ValueError(f"workers ({workers}) must be >= 0 and timeout ({timeout} s) > 0")
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
+    if ray_address is not None:
+        from interact.bench.ray_runner import import_ray, run_ray
+
+        import_ray()  # fails early, with the install hint, if Ray is missing
+    tasks = _tasks(suites, planners, predictor, out, limit, factory, mode)
+    # Resolving the planners' configs builds each planner once: an unknown name fails here, before any output.
+    config = make_config(suites, planners, predictor, tasks, workers, limit, factory, mode)
+    config["executor"] = {"kind": "sequential" if workers == 0 and ray_address is None else
+                          "ray" if ray_address is not None else "process-pool",
+                          "ray_address": ray_address, "timeout_s": timeout}
     order = {t.key: i for i, t in enumerate(tasks)}
     results_path = out / "results.parquet"
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
 
     rows: dict[tuple[str, str], dict[str, Any]] = {}
     if resume and results_path.exists():
+        modes = {t.key: _identity(t)["mode"] for t in tasks}  # a row of the other mode is not finished work
         rows = {(r["scenario_id"], r["planner"]): r for r in read_results(results_path)
-                if r["status"] == OK and (r["scenario_id"], r["planner"]) in order}
+                if r["status"] == OK and r.get("mode", REACTIVE) == modes.get((r["scenario_id"], r["planner"]))}
     todo = [t for t in tasks if t.key not in rows]
-    _write_json(out / "config.json", make_config(suites, planners, predictor, tasks, workers, limit, factory))
-
     bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), disable=not progress, desc="bench", unit="run")
 
     def done(row: dict[str, Any]) -> None:
@@ -361,13 +540,23 @@ def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.Path
         bar.update(1)
 
     try:
-        if workers == 0:
+        _write_json(out / "config.json", config)
+        if ray_address is not None:
+            if todo:
+                run_ray(todo, max(workers, 1), done, timeout, ray_address)
+        elif workers == 0:
             for task in todo:
-                done(run_task(task))
+                done(run_measured(task))
         elif todo:
-            _run_pool(todo, workers, done)
+            _run_pool(todo, workers, done, timeout)
+    except BaseException:
+        if created and not results_path.exists():
+            shutil.rmtree(out, ignore_errors=True)
+        raise
     finally:
         bar.close()
+        # Workers that were killed (timeout, a crash) leave their scenario builds behind.
+        shutil.rmtree(out / "tmp", ignore_errors=True)
     ordered = sorted(rows.values(), key=lambda r: order[(r["scenario_id"], r["planner"])])
     summary = summarize(ordered) if ordered else {"suite_version": SUITE_VERSION, "planners": {}, "failures": []}
     _write_json(out / "summary.json", summary)

@@ -48,6 +48,30 @@ class EgoTrack:
     valid: np.ndarray
 
 
+GOAL_RADIUS_M = 2.0
+"""[m] a goal given as a point (AV2: the AV's last position) is reached within this distance of the ego's rear
+axle: nuPlan's 2 m progress threshold (``score_progress_threshold``)."""
+
+
+@dataclass(frozen=True)
+class GoalRegion:
+    """Where, when and how the ego should arrive; every condition that is set must hold at one step.
+
+    ``lane_ids``: the ego's box centre lies in one of these lanes (their polygons; empty: no lane condition).
+    ``xy`` (2,) [m]: the ego's rear axle within ``radius`` [m] of this point (None: no point condition).
+    ``steps``: (first, last) recording steps, inclusive (None: any time). ``speed`` (lo, hi) [m/s] and
+    ``heading`` (lo, hi) [rad, the interval from lo counter-clockwise to hi]: bounds on the ego's state
+    (None: unbounded). With neither lanes nor a point the goal is only a time interval.
+    """
+
+    lane_ids: tuple[str, ...] = ()
+    xy: np.ndarray | None = None
+    radius: float = GOAL_RADIUS_M
+    steps: tuple[int, int] | None = None
+    speed: tuple[float, float] | None = None
+    heading: tuple[float, float] | None = None
+
+
 @dataclass(frozen=True)
 class ImportedScene:
     """An imported recording.
@@ -56,12 +80,14 @@ class ImportedScene:
     ``recorded``: every recorded agent except the ego over the whole recording, as ``Agents`` whose
     column ``j`` is recording step ``j`` (so ``recorded.x[:, scene.timestep]`` is the current step);
     ``valid`` is False where an agent was not observed. ``ego``: the recorded ego, or None where the
-    source has none (CommonRoad planning problems only give the initial state).
+    source has none (CommonRoad planning problems only give the initial state). ``goal``: the mission's
+    goal region (CommonRoad: the planning problem's goal; AV2: the AV's last recorded position).
     """
 
     scene: Scene
     recorded: Agents
     ego: EgoTrack | None
+    goal: GoalRegion
 
 
 def resample_polyline(xy: np.ndarray, num: int) -> np.ndarray:

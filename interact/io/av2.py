@@ -22,6 +22,7 @@ from interact.core.timing import DT
 from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
 from interact.io import (
     EgoTrack,
+    GoalRegion,
     ImportedScene,
     SceneImportError,
     history_window,
@@ -31,6 +32,9 @@ from interact.io import (
 )
 
 AV_TRACK_ID = "AV"
+
+ACCEL_FIT_STEPS = 5
+"""Recorded steps (0.5 s) over which the ego's current acceleration is fitted (``_recent_acceleration``)."""
 
 DEFAULT_SPEED_LIMIT = 13.89
 """[m/s] (50 km/h) for every lane: AV2 maps carry no speed limits."""
@@ -115,8 +119,7 @@ def import_av2(
     )
 
     t = current_step
-    # A backward difference of the recorded speed: AV2 gives no acceleration.
-    accel = (speed[t] - speed[t - 1]) / DT if t > 0 and valid[av, t - 1] else 0.0
+    accel = _recent_acceleration(speed, valid[av], t)
     ego = EgoState(x=float(ego_track.x[t]), y=float(ego_track.y[t]), heading=float(ego_track.heading[t]),
                    speed=float(speed[t]), acceleration=float(accel))
     route = _route(road, lane_types, ego_track, t, parquet_path)
@@ -131,7 +134,19 @@ def import_av2(
         scene.validate()
     except InvalidSceneError as exc:
         raise AV2ImportError(scenario_dir, f"imports to an invalid scene ({exc})") from exc
-    return ImportedScene(scene=scene, recorded=recorded, ego=ego_track)
+    return ImportedScene(scene=scene, recorded=recorded, ego=ego_track, goal=GoalRegion(xy=route.goal_xy))
+
+
+def _recent_acceleration(speed: np.ndarray, valid: np.ndarray, step: int) -> float:
+    """Acceleration [m/s^2] at ``step`` (AV2 gives none): the least-squares slope of the speed (T,) [m/s] over the
+    observed steps of the last ``ACCEL_FIT_STEPS`` up to ``step``. A one-step difference of AV2's speeds is too
+    noisy (in the test scenario 3.0 m/s^2 where the fit gives 1.8), and an over-estimate starts a closed loop
+    beyond the comfort bounds; only past steps are used, as a planner at ``step`` would have them."""
+    steps = np.arange(max(0, step - ACCEL_FIT_STEPS + 1), step + 1)
+    steps = steps[valid[steps]]
+    if len(steps) < 2:
+        return 0.0
+    return float(np.polyfit(steps * DT, speed[steps], 1)[0])
 
 
 def _one(folder: Path, pattern: str) -> Path:

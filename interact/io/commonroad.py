@@ -8,6 +8,7 @@ the ego's initial state and a goal region (lanelets, a shape, or only a time int
 
 from __future__ import annotations
 
+import logging
 import xml.etree.ElementTree as ET
 from collections import deque
 from pathlib import Path
@@ -18,7 +19,7 @@ from interact.core.errors import InvalidSceneError
 from interact.core.geometry import wrap_angle
 from interact.core.roadmap import Lane, LaneKind, RoadMap
 from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
-from interact.io import ImportedScene, SceneImportError, history_window, lane_geometry, route_to_goal
+from interact.io import GoalRegion, ImportedScene, SceneImportError, history_window, lane_geometry, route_to_goal
 
 SUPPORTED_VERSIONS = ("2018b", "2020a")
 """``commonRoadVersion`` values this importer is tested on (the files in ../shared/data/commonroad)."""
@@ -62,13 +63,23 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
     vehicle = vehicle if vehicle is not None else VehicleParams()
     version = _check_file(path)
     try:
-        from commonroad.common.file_reader import CommonRoadFileReader
+        # The XML reader itself rather than ``CommonRoadFileReader``, which only delegates XML files to it: that
+        # facade also imports commonroad-io's protobuf reader, whose generated modules (protoc 3.20, pinned
+        # protobuf==3.20.2) fail to import under the newer protobuf that other packages (e.g. ray) install.
+        from commonroad.common.reader.file_reader_xml import XMLFileReader
     except ModuleNotFoundError as exc:
-        raise CommonRoadImportError(path, "needs commonroad-io: pip install 'interact[commonroad]'") from exc
+        raise CommonRoadImportError(path, "needs commonroad-io >= 2024.1: pip install 'interact[commonroad]'") from exc
+    reader_log = logging.getLogger(XMLFileReader.__module__)
+    level = reader_log.level
+    # The reader warns once per junction that 2020a's successorsLeft/Right/Straight are "of deprecated format",
+    # which it converts itself: tens of lines that say nothing to the user.
+    reader_log.setLevel(logging.ERROR)
     try:
-        scenario, problems = CommonRoadFileReader(str(path)).open()
+        scenario, problems = XMLFileReader(str(path)).open()
     except Exception as exc:  # noqa: BLE001 - the reader raises many types for bad content; name the file
         raise CommonRoadImportError(path, f"cannot read the scenario ({type(exc).__name__}: {exc})") from exc
+    finally:
+        reader_log.setLevel(level)
     if problems is None or not problems.planning_problem_dict:
         raise CommonRoadImportError(path, "has no planning problem (the ego's initial state and goal)")
     if abs(float(scenario.dt) - 0.1) > 1e-9:
@@ -90,7 +101,7 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
         speed=float(init.velocity), acceleration=float(getattr(init, "acceleration", 0.0) or 0.0),
         yaw_rate=float(getattr(init, "yaw_rate", 0.0) or 0.0),
     )
-    route, goal_meta = _route(road, problem, scenario, centre, heading, float(init.velocity), path)
+    route, goal_meta, goal = _route(road, problem, scenario, centre, heading, float(init.velocity), path)
     meta = {
         "source": "commonroad", "name": str(scenario.scenario_id), "file": path.name, "format_version": version,
         "planning_problem_id": int(problem_id), "goal": goal_meta,
@@ -103,7 +114,7 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
         scene.validate()
     except InvalidSceneError as exc:
         raise CommonRoadImportError(path, f"imports to an invalid scene ({exc})") from exc
-    return ImportedScene(scene=scene, recorded=recorded, ego=None)
+    return ImportedScene(scene=scene, recorded=recorded, ego=None, goal=goal)
 
 
 def _check_file(path: Path) -> str:
@@ -232,9 +243,20 @@ def _states(obstacle) -> list:
     return [obstacle.initial_state] + (list(trajectory.state_list) if trajectory is not None else [])
 
 
+def _interval(states, name: str) -> tuple[float, float] | None:
+    """The hull (lo, hi) of attribute ``name``'s intervals over the goal states that set it, else None."""
+    found = [getattr(st, name) for st in states if getattr(st, name, None) is not None]
+    if not found:
+        return None
+    return min(float(i.start) for i in found), max(float(i.end) for i in found)
+
+
 def _route(road: RoadMap, problem, scenario, centre: np.ndarray, heading: float, speed: float, path: Path):
-    """Route and goal metadata from the goal region: its lanelets (or those under its shape), else - a goal
-    given only as a time interval - the straightest successor chain the ego covers until the goal time."""
+    """Route, goal metadata and ``GoalRegion`` from the goal: its lanelets (or those under its shape), else - a
+    goal given only as a time interval - the straightest successor chain the ego covers until the goal time.
+
+    A goal of several states becomes the union of their lanelets and the hull of their time, speed and
+    orientation intervals."""
     goal = problem.goal
     goal_lanes: list[str] = []
     for ids in (goal.lanelets_of_goal_position or {}).values():
@@ -242,24 +264,33 @@ def _route(road: RoadMap, problem, scenario, centre: np.ndarray, heading: float,
     has_position = any(getattr(s, "position", None) is not None for s in goal.state_list)
     if has_position and not goal_lanes:
         for state in goal.state_list:
-            centre_xy = np.asarray(state.position.center, float)
-            for ids in scenario.lanelet_network.find_lanelet_by_position([centre_xy]):
+            # A goal shape is one shape or a ShapeGroup of several; each one's centre picks its lanelets.
+            centres = [np.asarray(s.center, float) for s in getattr(state.position, "shapes", [state.position])]
+            for ids in scenario.lanelet_network.find_lanelet_by_position(centres):
                 goal_lanes.extend(str(i) for i in ids)
-    times = [s.time_step for s in goal.state_list if getattr(s, "time_step", None) is not None]
+    times = _interval(goal.state_list, "time_step")
+    speeds = _interval(goal.state_list, "velocity")
+    headings = _interval(goal.state_list, "orientation")
     meta = {
         "lanelets": sorted(set(goal_lanes)),
-        "time_step": [min(int(t.start) for t in times), max(int(t.end) for t in times)] if times else None,
+        "time_step": None if times is None else [int(times[0]), int(times[1])],
+        "velocity": None if speeds is None else list(speeds),
+        "orientation": None if headings is None else list(headings),
     }
+    region = GoalRegion(
+        lane_ids=tuple(meta["lanelets"]), steps=None if times is None else (int(times[0]), int(times[1])),
+        speed=speeds, heading=headings,
+    )
     start, _ = road.nearest_lane(centre, heading=heading)
     if not has_position:
-        horizon_s = 0.1 * meta["time_step"][1] if times else 0.0
+        horizon_s = 0.1 * meta["time_step"][1] if times is not None else 0.0
         lane_ids = tuple(road.follow(start, speed * horizon_s + TIME_ONLY_ROUTE_MARGIN))
         meta["kind"] = "time_only"
-        return Route(lane_ids=lane_ids, goal_xy=None), meta
+        return Route(lane_ids=lane_ids, goal_xy=None), meta, region
     lane_ids = route_to_goal(road, start, [g for g in goal_lanes if g in road.lanes])
     if lane_ids is None:
         raise CommonRoadImportError(
             path, f"no lane reaches the goal lanelets {meta['lanelets']} from the ego's lanelet {start}"
         )
     meta["kind"] = "lanelets"
-    return Route(lane_ids=lane_ids, goal_xy=road.lanes[lane_ids[-1]].centerline[-1].copy()), meta
+    return Route(lane_ids=lane_ids, goal_xy=road.lanes[lane_ids[-1]].centerline[-1].copy()), meta, region

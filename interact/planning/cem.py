@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from interact.core.dynamics import rollout
+from interact.core.dynamics import center_xy, rollout
 from interact.core.types import VehicleParams
 from interact.planning.noise import colored_noise
 
@@ -53,13 +53,20 @@ class CEMConfig:
 @dataclass(frozen=True)
 class CEMResult:
     """Per anchor (N, ...): best controls (N, T, 2), their states (N, T+1, 7), objective J (N,),
-    the anchors' own objective (N,), and the best objective after each iteration (K, N)."""
+    the anchors' own objective (N,), and the best objective after each iteration (K, N).
+
+    For pictures, the final iteration's samples as box-centre paths ``samples_xy`` (N, P, T+1, 2)
+    float32 [m, world frame] and ``elite_mask`` (N, P) bool (its elites); None when K = 0. Kept
+    always: one float32 copy of arrays the last iteration computed anyway (~40 kB at the defaults).
+    """
 
     controls: np.ndarray
     states: np.ndarray
     objective: np.ndarray
     anchor_objective: np.ndarray
     history: np.ndarray = field(repr=False)
+    samples_xy: np.ndarray | None = field(default=None, repr=False)
+    elite_mask: np.ndarray | None = field(default=None, repr=False)
 
 
 def trust_region_penalty(states: np.ndarray, anchor_states: np.ndarray) -> np.ndarray:
@@ -118,4 +125,9 @@ def refine(
         best_u[improved] = samples[rows, top][improved]
         best_x[improved] = states[rows, top][improved]
         history[k] = best_j
-    return CEMResult(best_u, best_x, best_j, anchor_j, history)
+    samples_xy = elite_mask = None
+    if config.iterations > 0:
+        samples_xy = center_xy(states, vehicle).astype(np.float32)
+        elite_mask = np.zeros(j.shape, dtype=bool)
+        np.put_along_axis(elite_mask, elite_idx, True, axis=1)
+    return CEMResult(best_u, best_x, best_j, anchor_j, history, samples_xy, elite_mask)

@@ -124,8 +124,10 @@ class InteractPlanner:
                 lambda x: self._terms(x, ctx, norm).total, weights, vehicle, cfg.cem, rng,
             )
             refined, refined_u, history = result.states, result.controls, result.history
+            samples_xy, elite_mask = result.samples_xy, result.elite_mask
         else:
             refined, refined_u, history = anchors.states, anchors.controls, None
+            samples_xy = elite_mask = None
         timings["refinement"] = _ms(t)
 
         # 4. Selection: argmax of each refined plan's score under its own anchor's prediction (Eq. 11).
@@ -144,7 +146,8 @@ class InteractPlanner:
             trajectory=trajectory, selected=selected, anchors=anchors.states, refined=refined,
             predictions=prediction, scores=scores, timings_ms=timings,
             extras={"anchor_labels": anchors.labels, "trust_weights": weights, "cem_history": history,
-                    "progress_norm_m": norm, "num_candidates": len(anchors.candidate_scores)},
+                    "progress_norm_m": norm, "num_candidates": len(anchors.candidate_scores),
+                    "cem_samples_xy": samples_xy, "cem_elite_mask": elite_mask},
         )
 
     def _terms(self, states: np.ndarray, ctx: ScoringContext, norm: float) -> ScoreTerms:

@@ -21,7 +21,10 @@ class PlanResult:
     futures; ``scores`` maps each score term name to its per-anchor values (K,) for the plans
     that were compared in the final selection; ``selected`` indexes the chosen anchor.
     ``timings_ms`` per stage; ``fell_back`` is True when the planner failed internally and the
-    trajectory is the controlled-braking fallback (``error`` then says why).
+    trajectory is the controlled-braking fallback (``error`` then says why). ``extras`` holds what a planner
+    adds for inspection and pictures; INTERACT's include ``cem_samples_xy`` (K, P, T+1, 2) float32, the final
+    CEM iteration's samples as box-centre paths [m, world frame], and ``cem_elite_mask`` (K, P) bool (None
+    without refinement).
     """
 
     trajectory: Trajectory

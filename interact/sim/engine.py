@@ -27,10 +27,18 @@ SUMO facts relied on (checked against libsumo 1.28):
 * ``--collision.action none`` keeps colliding vehicles in the simulation (the metrics detect collisions from
   the boxes) and ``--time-to-teleport -1`` stops SUMO from teleporting stuck vehicles away.
 * libsumo is one global simulation per process: only one ``SumoEngine`` may be open at a time.
+* ``vehicle.setStop(id, edge, pos, lane, duration)`` on a vehicle added at that position with speed 0 keeps it
+  parked there; SUMO's drivers overtake a stopped vehicle on a two-way road through the opposite lane (the net's
+  ``<neigh>`` lanes) when the oncoming traffic leaves a gap.
+
+Static objects and jaywalking pedestrians (``interact.sim.objects``) join the vehicles' boxes with their
+``AgentType``; a run with a goal ends when the ego reaches it (``interact.sim.goal``).
 """
 
 from __future__ import annotations
 
+import contextlib
+import io
 import math
 import os
 import time
@@ -42,14 +50,16 @@ import numpy as np
 import sumo
 
 from interact.core.control import LQRConfig, track
-from interact.core.dynamics import STATE_DIM, StateIndex, state_from_ego
+from interact.core.dynamics import STATE_DIM, StateIndex, center_xy, state_from_ego
 from interact.core.geometry import interpolate_polyline, polyline_arclength, wrap_angle
 from interact.core.roadmap import RoadMap
 from interact.core.timing import DT
 from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
 from interact.planning.result import Planner
 from interact.sim.behaviours import apply_behaviours, behaviour_modes
+from interact.sim.goal import Goal
 from interact.sim.log import RunLog, Tracks
+from interact.sim.objects import Jaywalker, SceneObjects, StaticObject
 from interact.sim.sumo_map import road_map_from_net
 
 HISTORY_STEPS = 21
@@ -60,6 +70,9 @@ EGO_ID = "ego"
 
 MOVE_TO_XY_FREE = 2
 """``keepRoute`` of ``moveToXY``: exact position, any edge (see the module docstring)."""
+
+PLAN_LOG_POSES = 41
+"""Poses of each step's planned trajectory kept in ``RunLog.plan_xy``: t = 0 and the 4 s planning horizon."""
 
 SUMO_OPTIONS = (
     "--no-step-log", "true",
@@ -115,7 +128,8 @@ class VehicleTypeSpec:
 class VehicleSpec:
     """One SUMO vehicle: ``route`` edge ids; it departs at ``depart`` [s] on lane index ``depart_lane`` of the
     first edge (0 = rightmost) with its front bumper at ``depart_pos`` [m along the lane] and ``depart_speed``
-    [m/s]. SUMO delays the insertion while the spot is unsafe."""
+    [m/s]. SUMO delays the insertion while the spot is unsafe. ``parked``: it stays stopped there for the whole run
+    (depart speed 0; a SUMO stop)."""
 
     id: str
     route: tuple[str, ...]
@@ -124,6 +138,7 @@ class VehicleSpec:
     depart_speed: float = 0.0
     depart: float = 0.0
     vtype: VehicleTypeSpec = field(default_factory=VehicleTypeSpec)
+    parked: bool = False
 
 
 @dataclass(frozen=True)
@@ -144,8 +159,9 @@ class EgoStart:
 
 @dataclass(frozen=True)
 class AgentBoxes:
-    """All SUMO vehicles at one step (the ego excluded): ``ids`` (A,), ``length`` / ``width`` (A,) [m], box centre
-    ``x``, ``y`` [m], ``heading`` [rad, CCW from +x], world-frame velocity ``vx``, ``vy`` [m/s], all (A,)."""
+    """All agents at one step (the ego excluded): ``ids`` (A,), ``length`` / ``width`` (A,) [m], box centre
+    ``x``, ``y`` [m], ``heading`` [rad, CCW from +x], world-frame velocity ``vx``, ``vy`` [m/s], all (A,), and
+    ``types`` (A,) ``AgentType`` codes (int8; None: all vehicles)."""
 
     ids: tuple[str, ...]
     length: np.ndarray
@@ -155,12 +171,39 @@ class AgentBoxes:
     heading: np.ndarray
     vx: np.ndarray
     vy: np.ndarray
+    types: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.types is None:
+            object.__setattr__(self, "types", np.full(len(self.ids), int(AgentType.VEHICLE), np.int8))
 
 
 # ---------------------------------------------------------------------------------------------- engine
 def sumo_binary() -> Path:
     """The ``sumo`` executable of the installed ``eclipse-sumo`` package (libsumo reads the command line only)."""
     return Path(sumo.SUMO_HOME) / "bin" / "sumo"
+
+
+_LIBSUMO_ARROW_NOTICE = ("Warning! pyarrow is installed with version", " Try to uninstall pyarrow or install")
+
+
+def import_libsumo():
+    """The libsumo module, imported without its pyarrow notice (``SumoEngine`` imports it on first use).
+
+    libsumo's ``__init__`` prints a two-line warning to stdout (which would corrupt ``--json`` output) whenever
+    the installed pyarrow's version differs from the Arrow SUMO was built against (1.28: Arrow 23.0, used only
+    for SUMO's Parquet outputs). The wheel bundles its own renamed libarrow, which pyarrow does not share, and no
+    SUMO Parquet output is used here, so the notice does not apply. Its only switch, ``LIBSUMO_AS_TRACI=quiet``,
+    also turns the ``traci`` package into a half-imported alias of libsumo; so the import's stdout is captured
+    instead and everything but that notice is printed again.
+    """
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        import libsumo
+    other = [line for line in printed.getvalue().splitlines() if not line.startswith(_LIBSUMO_ARROW_NOTICE)]
+    if other:
+        print("\n".join(other))
+    return libsumo
 
 
 class SumoEngine:
@@ -180,12 +223,12 @@ class SumoEngine:
         self.step_index = 0
         self._types: set[str] = set()
         self._dims: dict[str, tuple[float, float]] = {}
+        self._objects = SceneObjects()
 
     def __enter__(self) -> SumoEngine:
         if SumoEngine._open:
             raise RuntimeError("a SumoEngine is already open in this process (libsumo is one global simulation)")
-        import libsumo  # imported here: libsumo prints a pyarrow-version warning on import
-
+        libsumo = import_libsumo()
         self._sumo = libsumo
         libsumo.start([str(sumo_binary()), "-n", str(self.net_path), "--step-length", repr(DT), "--seed",
                        str(self.seed), *SUMO_OPTIONS, *self.options])
@@ -221,6 +264,14 @@ class SumoEngine:
                                departLane=str(spec.depart_lane), departPos=repr(float(spec.depart_pos)),
                                departSpeed=repr(float(spec.depart_speed)))
         self._dims[spec.id] = (spec.vtype.length, spec.vtype.width)
+        if spec.parked:
+            self._sumo.vehicle.setStop(spec.id, spec.route[0], float(spec.depart_pos), spec.depart_lane, 1e6)
+
+    def add_objects(self, objects: SceneObjects) -> None:
+        """Add static objects and jaywalkers (``objects.update`` moves the jaywalkers each step); their boxes
+        follow the vehicles' in ``boxes``."""
+        objects.add(self._sumo)
+        self._objects = objects
 
     def add_ego(self, route: Sequence[str], state: np.ndarray, params: VehicleParams, max_speed: float = 40.0,
                 external: bool = True) -> None:
@@ -278,8 +329,11 @@ class SumoEngine:
         heading = heading_from_sumo_angle(angle)
         c, s = np.cos(heading), np.sin(heading)
         half = 0.5 * dims[:, 0]
-        return AgentBoxes(ids, dims[:, 0].copy(), dims[:, 1].copy(), fx - half * c, fy - half * s, heading,
-                          speed * c, speed * s)
+        extra = self._objects.boxes()
+        return AgentBoxes(ids + extra["ids"], *(np.concatenate([a, extra[k]]) for k, a in (
+            ("length", dims[:, 0]), ("width", dims[:, 1]), ("x", fx - half * c), ("y", fy - half * s),
+            ("heading", heading), ("vx", speed * c), ("vy", speed * s),
+            ("types", np.full(n, int(AgentType.VEHICLE), np.int8)))))
 
     @property
     def traci(self):
@@ -300,13 +354,17 @@ class AgentHistory:
     """
 
     _SERIES = 5  # x, y, heading, vx, vy
+    # Step stamp of a slot never written. Not -1: in the first 2 s the window's columns reach back to steps < 0,
+    # and a -1 stamp would mark the step -1 column valid (with zeros) for every agent.
+    _NEVER = np.iinfo(np.int64).min
 
     def __init__(self, steps: int = HISTORY_STEPS):
         self.steps = steps
         self._row: dict[str, int] = {}
         self._data = np.zeros((0, steps, self._SERIES))
-        self._time = np.full((0, steps), -1, dtype=np.int64)
+        self._time = np.full((0, steps), self._NEVER, dtype=np.int64)
         self._dims = np.zeros((0, 2))
+        self._kinds = np.zeros(0, np.int8)
         self._t = -1
         self._current: np.ndarray = np.zeros(0, dtype=np.int64)
         self._current_ids: tuple[str, ...] = ()
@@ -320,13 +378,15 @@ class AgentHistory:
                 self._row[v] = len(self._row)
             grow = len(new)
             self._data = np.concatenate([self._data, np.zeros((grow, self.steps, self._SERIES))])
-            self._time = np.concatenate([self._time, np.full((grow, self.steps), -1, dtype=np.int64)])
+            self._time = np.concatenate([self._time, np.full((grow, self.steps), self._NEVER, dtype=np.int64)])
             self._dims = np.concatenate([self._dims, np.zeros((grow, 2))])
+            self._kinds = np.concatenate([self._kinds, np.zeros(grow, np.int8)])
         rows = np.array([self._row[v] for v in boxes.ids], dtype=np.int64)
         slot = self._t % self.steps
         self._data[rows, slot] = np.stack([boxes.x, boxes.y, boxes.heading, boxes.vx, boxes.vy], axis=-1)
         self._time[rows, slot] = self._t
         self._dims[rows] = np.stack([boxes.length, boxes.width], axis=-1)
+        self._kinds[rows] = boxes.types
         self._current, self._current_ids = rows, boxes.ids
 
     def agents(self) -> Agents:
@@ -337,7 +397,7 @@ class AgentHistory:
         data = self._data[rows][:, order]
         valid = self._time[rows][:, order] == times
         data = np.where(valid[..., None], data, 0.0)
-        return Agents(self._current_ids, np.full(len(rows), int(AgentType.VEHICLE), np.int8),
+        return Agents(self._current_ids, self._kinds[rows].copy(),
                       self._dims[rows, 0].copy(), self._dims[rows, 1].copy(), data[..., 0], data[..., 1],
                       data[..., 2], data[..., 3], data[..., 4], valid)
 
@@ -359,14 +419,14 @@ class _TrackRecorder:
         steps, num = len(self._frames), len(column)
         series = {k: np.full((steps, num), np.nan) for k in ("x", "y", "heading", "vx", "vy")}
         valid = np.zeros((steps, num), dtype=bool)
-        length, width = np.zeros(num), np.zeros(num)
+        length, width, types = np.zeros(num), np.zeros(num), np.zeros(num, np.int8)
         for t, frame in enumerate(self._frames):
             cols = np.array([column[v] for v in frame.ids], dtype=np.int64)
             for k, arr in series.items():
                 arr[t, cols] = getattr(frame, k)
             valid[t, cols] = True
-            length[cols], width[cols] = frame.length, frame.width
-        return Tracks(tuple(column), np.full(num, int(AgentType.VEHICLE), np.int8), length, width, valid=valid,
+            length[cols], width[cols], types[cols] = frame.length, frame.width, frame.types
+        return Tracks(tuple(column), types, length, width, valid=valid,
                       **series)
 
 
@@ -387,8 +447,10 @@ def route_edges(lane_ids: Sequence[str], start_lane: str) -> tuple[str, ...]:
 @dataclass(frozen=True)
 class ScenarioRun:
     """What a run needs besides the planner: the net, the SUMO traffic, the ego's start, its route (SUMO lane
-    ids, a successor chain in the net's ``RoadMap``) and optional goal [m], the number of DT steps, the seed,
-    the ego vehicle and SUMO options."""
+    ids, a successor chain in the net's ``RoadMap``) and optional goal [m] (with ``end_at_goal`` the run ends when the
+    ego reaches it; training-data generation keeps the full duration),
+    the number of DT steps, the seed, the ego vehicle, SUMO options, and the scripted ``statics`` and
+    ``pedestrians`` (``interact.sim.objects``)."""
 
     net_path: Path
     traffic: tuple[VehicleSpec, ...]
@@ -400,27 +462,144 @@ class ScenarioRun:
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     scenario_id: str = ""
     sumo_options: tuple[str, ...] = ()
+    statics: tuple[StaticObject, ...] = ()
+    pedestrians: tuple[Jaywalker, ...] = ()
+    end_at_goal: bool = True
+
+    def goal(self, road: RoadMap) -> Goal | None:
+        """The goal on the route (``interact.sim.goal``), None without ``goal_xy``."""
+        return None if self.goal_xy is None else Goal.on_route(road, self.route_lanes, self.goal_xy)
+
+
+def _expert_drive(run: ScenarioRun, road: RoadMap, driver: EgoDriver | None = None) -> tuple[np.ndarray, Tracks]:
+    """``expert_run``'s ego states (M+1, 7) and the agent tracks of the same M+1 steps; ``driver`` changes SUMO's
+    parameters of the ego's driver (default: SUMO's defaults)."""
+    start = state_from_ego(run.ego_start.state(road))
+    modes = behaviour_modes(run.traffic)
+    recorder = _TrackRecorder()
+    objects, goal = SceneObjects(run.statics, run.pedestrians), run.goal(road)
+    with SumoEngine(run.net_path, run.seed, run.sumo_options) as engine:
+        for spec in run.traffic:
+            engine.add_vehicle(spec)
+        engine.add_objects(objects)
+        engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id), start, run.vehicle, external=False)
+        if driver is not None:
+            driver.apply(engine.traci, EGO_ID)
+        boxes = engine.step()
+        recorder.push(boxes)
+        states = [engine.ego_state(run.vehicle)]
+        for t in range(run.steps):
+            # The same behaviour modes as in closed loop: cautious agents yield to SUMO's ego too.
+            apply_behaviours(engine.traci, states[-1], run.vehicle, boxes, modes, DT)
+            objects.update(engine.traci, center_xy(states[-1], run.vehicle), t)
+            boxes = engine.step()
+            if not engine.has_ego():
+                break
+            recorder.push(boxes)
+            states.append(engine.ego_state(run.vehicle, states[-1]))
+            if run.end_at_goal and goal is not None and goal.reached(states[-1], run.vehicle):
+                break
+    return np.array(states), recorder.tracks()
+
+
+def goal_metadata(goal: Goal | None, ego: np.ndarray, expert: np.ndarray, vehicle: VehicleParams) -> dict:
+    """``RunLog.metadata`` entries ``goal_reached_step`` / ``expert_goal_reached_step``: the first step at which the
+    ego (N+1, 7) / the expert (M+1, 7) states reach the goal, None if never (or without a goal)."""
+    if goal is None:
+        return {"goal_reached_step": None, "expert_goal_reached_step": None}
+    return {"goal_reached_step": goal.first_reached(ego, vehicle),
+            "expert_goal_reached_step": goal.first_reached(expert, vehicle)}
 
 
 def expert_run(run: ScenarioRun, road: RoadMap) -> np.ndarray:
     """The reference ego states (M+1, 7), M <= ``run.steps``: SUMO's own driver drives the ego from its start
     along the route's edges through the same traffic (it stops early if the ego leaves the network)."""
-    start = state_from_ego(run.ego_start.state(road))
-    modes = behaviour_modes(run.traffic)
-    with SumoEngine(run.net_path, run.seed, run.sumo_options) as engine:
-        for spec in run.traffic:
-            engine.add_vehicle(spec)
-        engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id), start, run.vehicle, external=False)
-        boxes = engine.step()
-        states = [engine.ego_state(run.vehicle)]
-        for _ in range(run.steps):
-            # The same behaviour modes as in closed loop: cautious agents yield to SUMO's ego too.
-            apply_behaviours(engine.traci, states[-1], run.vehicle, boxes, modes, DT)
-            boxes = engine.step()
-            if not engine.has_ego():
-                break
-            states.append(engine.ego_state(run.vehicle, states[-1]))
-    return np.array(states)
+    return _expert_drive(run, road)[0]
+
+
+@dataclass(frozen=True)
+class EgoDriver:
+    """SUMO driver parameters of a SUMO-driven ego (``expert_log``; the training-data generator varies them):
+    ``speed_factor`` (desired speed / limit), ``imperfection`` (Krauss sigma), LC2013's ``lc_speed_gain`` and
+    ``lc_assertive``. The defaults are SUMO's."""
+
+    speed_factor: float = 1.0
+    imperfection: float = 0.5
+    lc_speed_gain: float = 1.0
+    lc_assertive: float = 1.0
+
+    def apply(self, traci, vehicle_id: str) -> None:
+        traci.vehicle.setSpeedFactor(vehicle_id, self.speed_factor)
+        traci.vehicle.setImperfection(vehicle_id, self.imperfection)
+        traci.vehicle.setParameter(vehicle_id, "laneChangeModel.lcSpeedGain", repr(self.lc_speed_gain))
+        traci.vehicle.setParameter(vehicle_id, "laneChangeModel.lcAssertive", repr(self.lc_assertive))
+
+
+def expert_log(run: ScenarioRun, driver: EgoDriver | None = None) -> RunLog:
+    """The expert run (``expert_run``) as a ``RunLog`` of its own, with the agent tracks of that run: the benchmark
+    planner ``idm`` (SUMO's own driver as the ego; its expert is itself, so its progress ratio is 1). ``driver``:
+    other SUMO parameters for the ego's driver (training data)."""
+    road = road_map_from_net(run.net_path)
+    route = Route(run.route_lanes, None if run.goal_xy is None else np.asarray(run.goal_xy, dtype=float))
+    states, tracks = _expert_drive(run, road, driver)
+    metadata = {"expert": "sumo_driver", "planner": "idm", "fallbacks": 0,
+                **goal_metadata(run.goal(road), states, states, run.vehicle)}
+    return RunLog(road, route, states, tracks, states, run.vehicle, run.scenario_id, run.seed, metadata)
+
+
+class PlannerDriver:
+    """The planner's side of one closed-loop run, shared by ``closed_loop`` (SUMO drives the agents) and
+    ``interact.sim.replay`` (recorded agents replay): each step builds the ``Scene`` (map, ego, agents, route),
+    calls ``planner.plan`` and tracks the plan one DT with nuPlan's two-stage controller (``control.track``: LQR +
+    kinematic bicycle with actuator lags). It keeps what the ``RunLog`` reports: the fallback count, each step's
+    planned path and the simulation overhead. Mutable: one per run; ``lqr`` defaults to ``LQRConfig()``."""
+
+    def __init__(self, planner: Planner, road: RoadMap, route: Route, vehicle: VehicleParams,
+                 lqr: LQRConfig | None = None):
+        self.planner, self.road, self.route, self.vehicle = planner, road, route, vehicle
+        self.lqr = LQRConfig() if lqr is None else lqr
+        self.fallbacks = 0
+        self._plans: list[np.ndarray] = []
+        self._overhead_s: list[float] = []
+        self._planning_s = 0.0
+
+    def step(self, state: np.ndarray, agents: Agents, timestep: int) -> np.ndarray:
+        """Plan on the scene with the ego at rear-axle ``state`` (7,), ``agents`` (their history) and ``timestep``;
+        return the ego's state (7,) one DT later."""
+        scene = Scene(self.road, EgoState(*(float(v) for v in state)), agents, self.route, self.vehicle,
+                      timestep=timestep)
+        t0 = time.perf_counter()
+        result = self.planner.plan(scene)
+        self._planning_s = time.perf_counter() - t0
+        self.fallbacks += bool(result.fell_back)
+        self._plans.append(result.trajectory.poses[:PLAN_LOG_POSES, :2].astype(np.float32))
+        _, states = track(state, result.trajectory.poses[None], self.vehicle, self.lqr, num_steps=1, lags=True)
+        return states[0, 1].copy()
+
+    def lap(self, started: float) -> None:
+        """End the step begun at ``started`` (``time.perf_counter()``): its time less the planner's is simulation
+        overhead (agent update + scene building + tracking)."""
+        self._overhead_s.append(time.perf_counter() - started - self._planning_s)
+
+    def plan_xy(self, num_steps: int) -> np.ndarray:
+        """``RunLog.plan_xy`` (num_steps, ``PLAN_LOG_POSES``, 2): each step's planned rear-axle path; NaN where a
+        step has no plan (the last)."""
+        plan_xy = np.full((num_steps, PLAN_LOG_POSES, 2), np.nan, dtype=np.float32)
+        for t, plan in enumerate(self._plans[:num_steps]):
+            plan_xy[t, : len(plan)] = plan
+        return plan_xy
+
+    def metadata(self, expert: str, mode: str) -> dict:
+        """``RunLog.metadata``: the kind of ``expert``, the agents' ``mode`` (reactive / nonreactive), the planner's
+        name, the fallback count and the overhead [ms] p50 / p95 / max."""
+        ms = 1e3 * np.array(self._overhead_s) if self._overhead_s else np.zeros(1)
+        return {
+            "expert": expert,
+            "mode": mode,
+            "planner": getattr(self.planner, "name", type(self.planner).__name__),
+            "fallbacks": self.fallbacks,
+            "overhead_ms": {"p50": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())},
+        }
 
 
 def closed_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None = None, expert: bool = True) -> RunLog:
@@ -428,53 +607,47 @@ def closed_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None = None
 
     Step 0 is the state after SUMO's insertion step. Each of the ``run.steps`` steps: scene (map, ego,
     ``HISTORY_STEPS`` of agent history, route) -> ``planner.plan`` -> one step of ``control.track`` with
-    actuator lags on the planned poses -> ``place_ego`` -> SUMO step. The run ends early when the ego leaves
-    the network. ``expert``: ``RunLog.expert`` is ``expert_run`` (else the ego's own states, for tests that do
+    actuator lags on the planned poses -> ``place_ego`` -> SUMO step. The run ends early when the ego reaches its
+    goal (``metadata['goal_reached_step']``; the expert run ends there too) or leaves the network. ``expert``:
+    ``RunLog.expert`` is ``expert_run`` (else the ego's own states, for tests that do
     not need the progress ratio; ``metadata['expert']`` says which). ``lqr`` defaults to ``LQRConfig()``.
     ``metadata['overhead_ms']`` holds the per-step simulation overhead (SUMO step + scene building + tracking,
-    planner excluded): p50 / p95 / max.
+    planner excluded): p50 / p95 / max. ``RunLog.plan_xy`` holds each step's planned rear-axle path (its first
+    ``PLAN_LOG_POSES`` poses), for videos.
     """
-    lqr = LQRConfig() if lqr is None else lqr
     road = road_map_from_net(run.net_path)
     route = Route(run.route_lanes, None if run.goal_xy is None else np.asarray(run.goal_xy, dtype=float))
     state = state_from_ego(run.ego_start.state(road))
+    driver = PlannerDriver(planner, road, route, run.vehicle, lqr)
     modes = behaviour_modes(run.traffic)  # agent id -> assertive / cautious, carried by the vehicle-type ids
     history, recorder = AgentHistory(), _TrackRecorder()
-    ego_states, overhead, fell_back = [state], [], 0
+    ego_states = [state]
+    objects, goal = SceneObjects(run.statics, run.pedestrians), run.goal(road)
     with SumoEngine(run.net_path, run.seed, run.sumo_options) as engine:
         for spec in run.traffic:
             engine.add_vehicle(spec)
+        engine.add_objects(objects)
         engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id), state, run.vehicle)
         boxes = engine.step()
         for t in range(run.steps):
             t0 = time.perf_counter()
             history.push(boxes)
             recorder.push(boxes)
-            ego = EgoState(*(float(v) for v in state))
-            scene = Scene(road, ego, history.agents(), route, run.vehicle, timestep=t)
-            t1 = time.perf_counter()
-            result = planner.plan(scene)
-            t2 = time.perf_counter()
-            fell_back += bool(result.fell_back)
-            _, states = track(state, result.trajectory.poses[None], run.vehicle, lqr, num_steps=1, lags=True)
-            state = states[0, 1].copy()
+            state = driver.step(state, history.agents(), t)
             engine.place_ego(state, run.vehicle)
             # Cautious agents yield to the ego's swept path before SUMO moves them (interPlan's behaviours).
             apply_behaviours(engine.traci, state, run.vehicle, boxes, modes, DT)
+            objects.update(engine.traci, center_xy(ego_states[-1], run.vehicle), t)  # the ego at step t, as SUMO has it
             boxes = engine.step()
-            overhead.append((t1 - t0) + (time.perf_counter() - t2))
+            driver.lap(t0)
             ego_states.append(state)
-            if not engine.has_ego():
+            if not engine.has_ego() or (run.end_at_goal and goal is not None and goal.reached(state, run.vehicle)):
                 break
         history.push(boxes)
         recorder.push(boxes)
     ego_log = np.array(ego_states).reshape(-1, STATE_DIM)
-    ms = 1e3 * np.array(overhead) if overhead else np.zeros(1)
-    metadata = {
-        "expert": "sumo_driver" if expert else "ego_states",
-        "planner": getattr(planner, "name", type(planner).__name__),
-        "fallbacks": fell_back,
-        "overhead_ms": {"p50": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())},
-    }
-    return RunLog(road, route, ego_log, recorder.tracks(), expert_run(run, road) if expert else ego_log,
-                  run.vehicle, run.scenario_id, run.seed, metadata)
+    reference = expert_run(run, road) if expert else ego_log
+    metadata = {**driver.metadata("sumo_driver" if expert else "ego_states", mode="reactive"),
+                **goal_metadata(goal, ego_log, reference, run.vehicle)}
+    return RunLog(road, route, ego_log, recorder.tracks(), reference, run.vehicle, run.scenario_id, run.seed,
+                  metadata, plan_xy=driver.plan_xy(len(ego_log)))

@@ -11,6 +11,9 @@ route, the map in the scene file's encoding, agent ids and types, and the SHA-25
 last, each atomically, so a JSON that exists names a complete arrays file. ``load`` checks the format,
 version, fields, digest, array names, dtypes and shapes; every problem raises one ``InvalidRunLogError``
 naming the file and the problem.
+
+Versions: 2 added the optional ``plan_xy`` array (the executed plan of every step, for videos); version 1
+files still load, with ``plan_xy`` None.
 """
 
 from __future__ import annotations
@@ -35,7 +38,9 @@ from interact.core.timing import DT
 from interact.core.types import AGENT_TYPE_NAMES, AgentType, Route, VehicleParams
 
 FORMAT = "interact-runlog"
-VERSION = 1
+VERSION = 2
+READ_VERSIONS = (1, 2)
+"""Versions ``load`` reads (module docstring)."""
 DEFAULT_NAME = "run"
 """File stem used when ``save`` / ``load`` are given a directory."""
 
@@ -100,7 +105,9 @@ class RunLog:
     [rad], speed [m/s], acceleration [m/s^2], steering angle [rad], yaw rate [rad/s]); ``agents`` the tracks
     over the same N+1 steps; ``expert`` (M+1, 7) the reference ego run in the same layout (the denominator of
     the progress ratio, REFERENCE §3.4). ``scenario_id``, ``seed`` and ``metadata`` (JSON values) identify the
-    run. Construction checks the shapes (``ValueError``).
+    run. ``plan_xy`` (N+1, P, 2) [m, world frame], or None where not recorded, is the rear-axle path of the
+    trajectory the planner returned at each step (its first P poses, DT apart); rows without a plan (the last
+    step) are NaN. Construction checks the shapes (``ValueError``).
     """
 
     map: RoadMap
@@ -113,6 +120,7 @@ class RunLog:
     seed: int = 0
     metadata: dict[str, Any] = field(default_factory=dict)
     dt: float = DT
+    plan_xy: np.ndarray | None = None
 
     def __post_init__(self):
         problem = _shape_problem(self)
@@ -154,6 +162,10 @@ def _shape_problem(log: RunLog) -> str | None:
         return "agents.valid must be a bool array"
     if not log.dt > 0:
         return f"dt must be positive, got {log.dt}"
+    plan = log.plan_xy
+    if plan is not None and (not isinstance(plan, np.ndarray) or plan.ndim != 3 or plan.shape[0] != steps
+                             or plan.shape[2] != 2):
+        return f"plan_xy must be a (ego steps = {steps}, poses, 2) array, got {getattr(plan, 'shape', type(plan))}"
     return None
 
 
@@ -189,6 +201,8 @@ def save_run_log(log: RunLog, target: str | os.PathLike) -> Path:
         **{f"agent_{k}": np.asarray(getattr(tr, k), float) for k in _TRACK_SERIES},
         "agent_valid": np.asarray(tr.valid, bool),
     }
+    if log.plan_xy is not None:
+        arrays["plan_xy"] = np.asarray(log.plan_xy, np.float32)
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     blob = buf.getvalue()
@@ -245,9 +259,10 @@ def _read_document(json_path: Path) -> dict[str, Any]:
     # Format and version first: another version may have other fields.
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise InvalidRunLogError(json_path, f"not an {FORMAT} document")
-    if type(doc.get("version")) is not int or doc["version"] != VERSION:
+    if type(doc.get("version")) is not int or doc["version"] not in READ_VERSIONS:
         raise InvalidRunLogError(
-            json_path, f"unsupported {FORMAT} version {doc.get('version')!r} (this build reads version {VERSION})"
+            json_path, f"unsupported {FORMAT} version {doc.get('version')!r} (this build reads versions "
+                       f"{', '.join(map(str, READ_VERSIONS))})"
         )
     return _require(doc, _TOP_KEYS, "the document", json_path)
 
@@ -267,7 +282,8 @@ def _read_arrays(npz_path: Path, digest: Any) -> dict[str, np.ndarray]:
             missing = [k for k in _ARRAY_KEYS if k not in npz.files]
             if missing:
                 raise InvalidRunLogError(npz_path, f"lacks array {missing[0]!r}")
-            return {k: npz[k] for k in _ARRAY_KEYS}
+            # plan_xy is optional (module docstring: version 2).
+            return {k: npz[k] for k in (*_ARRAY_KEYS, "plan_xy") if k in npz.files}
     except InvalidRunLogError:
         raise
     except (ValueError, OSError, EOFError, zipfile.BadZipFile) as exc:
@@ -295,7 +311,7 @@ def _from_document(doc: dict[str, Any], json_path: Path) -> RunLog:
     npz_path = json_path.with_name(adoc["file"])
     arrays = _read_arrays(npz_path, adoc["sha256"])
     for key, arr in arrays.items():
-        expected = np.bool_ if key == "agent_valid" else np.float64
+        expected = {"agent_valid": np.bool_, "plan_xy": np.float32}.get(key, np.float64)
         if arr.dtype != expected:
             raise InvalidRunLogError(npz_path, f"array {key!r} has dtype {arr.dtype}, expected {np.dtype(expected)}")
 
@@ -334,6 +350,7 @@ def _from_document(doc: dict[str, Any], json_path: Path) -> RunLog:
             seed=doc["seed"],
             metadata=doc["metadata"],
             dt=float(doc["dt"]),
+            plan_xy=arrays.get("plan_xy"),
         )
     except ValueError as exc:  # shape checks of RunLog / Tracks
         raise InvalidRunLogError(npz_path, str(exc)) from None

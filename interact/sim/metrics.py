@@ -84,6 +84,17 @@ MULTIPLICATIVE = (
     "no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress", "driving_direction_compliance"
 )
 """The multiplicative set of CLS and of interPlan's default (lane-change) types (§3.3, §4.5)."""
+PASSING_MULTIPLICATIVE = (
+    "no_ego_at_fault_collisions", "drivable_area_compliance", "ego_is_making_progress", "passes_obstacle"
+)
+"""interPlan's multiplicative set of the stopped-vehicle and construction types (§4.5): passing needs the oncoming /
+closed lane, so driving_direction_compliance joins the weighted mean (weight 1)."""
+MULTIPLICATIVE_BY_TYPE = {
+    "parked-vehicle": PASSING_MULTIPLICATIVE,
+    "construction": PASSING_MULTIPLICATIVE,
+    "jaywalker": (*MULTIPLICATIVE, "passes_obstacle"),
+}
+"""Scenario type -> its multiplicative set where it differs from ``MULTIPLICATIVE`` (interPlan, §4.5)."""
 
 
 @dataclass(frozen=True)
@@ -462,9 +473,31 @@ def lane_changes_to_goal(log: RunLog) -> MetricResult:
     return MetricResult(score, details)
 
 
+def passes_obstacle(log: RunLog, obstacle_ids: tuple[str, ...]) -> MetricResult:
+    """interPlan ``ego_sorts_{stopped_vehicle,construction_zone,jaywalking_pedestrian}`` (§4.5): 1 iff the ego's
+    centre ends at least as far along the route centreline as the farthest projection of any obstacle track
+    (every valid step of the tracks ``obstacle_ids``: a parked vehicle, the cones, the pedestrian's whole crossing),
+    i.e. the ego got past the obstacle. Arc lengths are measured from the ego's start; ids not in the log are
+    ignored, and without any obstacle the score is 1. Details: the ego's and the obstacle's arc length [m]."""
+    cols = [i for i, a in enumerate(log.agents.ids) if a in set(obstacle_ids)]
+    if not cols or not log.route.lane_ids:
+        return MetricResult(1.0, {"ego_progress_m": None, "obstacle_progress_m": None})
+    xy, s = log.map.chain_polyline(log.route.lane_ids)
+    ego, _ = project_to_polyline(center_xy(log.ego[[0, -1]], log.vehicle), xy, s)
+    tr = log.agents
+    valid = tr.valid[:, cols]
+    pts = np.stack([tr.x[:, cols][valid], tr.y[:, cols][valid]], axis=-1)
+    obstacle, _ = project_to_polyline(pts, xy, s)
+    far = float(obstacle.max()) - float(ego[0])
+    gained = float(ego[1] - ego[0])
+    return MetricResult(float(gained >= far), {"ego_progress_m": gained, "obstacle_progress_m": far})
+
+
 # ---------------------------------------------------------------------------------------------- aggregate
-def compute_metrics(log: RunLog, lane_changes: bool = False) -> dict[str, MetricResult]:
-    """Every CLS metric of ``log`` (and interPlan's lane_changes_to_goal if ``lane_changes``), by nuPlan name."""
+def compute_metrics(log: RunLog, lane_changes: bool = False,
+                    obstacles: tuple[str, ...] = ()) -> dict[str, MetricResult]:
+    """Every CLS metric of ``log`` (and interPlan's lane_changes_to_goal if ``lane_changes``, passes_obstacle if
+    ``obstacles`` names the obstacle's track ids), by nuPlan name."""
     progress = ego_progress_along_expert_route(log)
     out = {
         "no_ego_at_fault_collisions": no_ego_at_fault_collisions(log),
@@ -478,6 +511,8 @@ def compute_metrics(log: RunLog, lane_changes: bool = False) -> dict[str, Metric
     }
     if lane_changes:
         out["lane_changes_to_goal"] = lane_changes_to_goal(log)
+    if obstacles:
+        out["passes_obstacle"] = passes_obstacle(log, obstacles)
     return out
 
 
@@ -493,7 +528,12 @@ def aggregate(scores: dict[str, float], multiplicative: tuple[str, ...] = MULTIP
     return {**scores, "multiplicative": gate, "weighted": weighted, "score": gate * weighted}
 
 
-def cls_score(log: RunLog, lane_changes: bool = False) -> dict[str, float]:
+def cls_score(log: RunLog, lane_changes: bool = False, obstacles: tuple[str, ...] = (),
+              scenario_type: str = "") -> dict[str, float]:
     """The scenario's CLS score with every term (the same set in reactive and non-reactive mode, §3.3); with
-    ``lane_changes`` interPlan's lane_changes_to_goal enters the weighted mean with weight 4 (§4.5)."""
-    return aggregate({name: r.score for name, r in compute_metrics(log, lane_changes).items()})
+    ``lane_changes`` interPlan's lane_changes_to_goal enters the weighted mean with weight 4, with ``obstacles``
+    its passes_obstacle term is computed; the multiplicative set is ``scenario_type``'s (``MULTIPLICATIVE_BY_TYPE``,
+    §4.5)."""
+    scores = {name: r.score for name, r in compute_metrics(log, lane_changes, obstacles).items()}
+    multiplicative = MULTIPLICATIVE_BY_TYPE.get(scenario_type, MULTIPLICATIVE) if obstacles else MULTIPLICATIVE
+    return aggregate(scores, multiplicative)

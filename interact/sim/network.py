@@ -15,7 +15,12 @@ SUMO facts relied on:
   centre marking; ``"center"`` centres the lanes on the line.
 * Once a connection file names connections *from* an edge, netconvert uses only those for that edge
   and guesses the rest of the network. A lane without an outgoing connection ends there (lane drop).
-* ``disallow="all"`` closes a lane: netconvert builds no connections to or from it.
+* ``disallow="all"`` closes a lane: netconvert builds no connections to or from it. A lane that disallows only
+  some classes (``"passenger"``: SUMO's default car class) keeps its connections for the others, so it stays in
+  the lane graph while SUMO's cars change out of it before it starts.
+* At a ``priority`` node the edges with the highest ``priority`` attribute form the main road; a left turn from
+  the main road yields to the oncoming main-road traffic. At a ``traffic_light`` node netconvert's default
+  program gives a left turn without its own lane a yielding green (``g``) while the oncoming traffic has green.
 * ``--opposites.guess`` writes ``<neigh>`` elements pairing the innermost lanes of two-way roads.
 * The net file starts with a comment holding the generation time and the absolute input paths; it is
   stripped so that the same spec gives the same bytes.
@@ -34,6 +39,11 @@ from xml.sax.saxutils import quoteattr
 import sumo
 
 NODE_TYPES = ("priority", "traffic_light", "dead_end")
+URBAN_JUNCTION_RADIUS = 8.0
+"""Turning radius [m] at the urban networks' junctions (netconvert's default of 4 m makes turns so tight that a
+car tracking the connector's centreline sweeps its corners past the lane border)."""
+URBAN_OPTIONS = ("--default.junctions.radius", repr(URBAN_JUNCTION_RADIUS))
+"""netconvert options of the urban junction networks (``NetworkSpec.options``)."""
 SPREAD_TYPES = ("right", "center", "roadCenter")
 
 NETCONVERT_OPTIONS = (
@@ -75,7 +85,8 @@ class EdgeSpec:
     """A one-way road from ``from_node`` to ``to_node`` with ``num_lanes`` lanes of ``lane_width`` [m]
     and ``speed`` [m/s]. ``shape`` are intermediate geometry points (x, y) [m] between the two nodes
     (empty: straight). ``disallow`` pairs a lane index with SUMO vehicle classes it bans (``"all"``
-    closes the lane). SUMO lane ids are ``f"{id}_{index}"``."""
+    closes the lane). ``priority``: SUMO's road priority at ``priority`` nodes (None: netconvert's default).
+    SUMO lane ids are ``f"{id}_{index}"``."""
 
     id: str
     from_node: str
@@ -86,6 +97,7 @@ class EdgeSpec:
     shape: tuple[tuple[float, float], ...] = ()
     disallow: tuple[tuple[int, str], ...] = ()
     spread_type: str = "right"
+    priority: int | None = None
 
     def __post_init__(self) -> None:
         f = f"edges[{self.id!r}]"
@@ -117,12 +129,14 @@ class ConnectionSpec:
 
 @dataclass(frozen=True)
 class NetworkSpec:
-    """A whole network; ``name`` names the output files (``<name>.net.xml``)."""
+    """A whole network; ``name`` names the output files (``<name>.net.xml``); ``options`` are netconvert options
+    added to ``NETCONVERT_OPTIONS`` (e.g. traffic-light timing)."""
 
     name: str
     nodes: tuple[NodeSpec, ...]
     edges: tuple[EdgeSpec, ...]
     connections: tuple[ConnectionSpec, ...] = ()
+    options: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not re.fullmatch(r"[A-Za-z0-9_.-]+", self.name):
@@ -153,6 +167,8 @@ def _edges_xml(spec: NetworkSpec) -> str:
             f'numLanes="{e.num_lanes}" speed="{_num(e.speed)}" width="{_num(e.lane_width)}" '
             f'spreadType="{e.spread_type}"'
         )
+        if e.priority is not None:
+            attrs += f' priority="{e.priority}"'
         if e.shape:
             # SUMO edge shapes run from the from-node to the to-node inclusive.
             nodes = {n.id: n for n in spec.nodes}
@@ -228,7 +244,7 @@ def build_network(spec: NetworkSpec, out_dir: str | Path) -> Path:
         args += [f"--{option}", path.name]
     net_path = out / f"{spec.name}.net.xml"
     tmp_path = out / f"{spec.name}.net.xml.tmp"
-    args += [*NETCONVERT_OPTIONS, "--output-file", tmp_path.name]
+    args += [*NETCONVERT_OPTIONS, *spec.options, "--output-file", tmp_path.name]
     # SUMO_HOME from the package gives netconvert its XML schemas and type maps.
     env = {**os.environ, "SUMO_HOME": str(sumo.SUMO_HOME)}
     proc = subprocess.run(args, cwd=out, env=env, capture_output=True, text=True, check=False)
@@ -322,15 +338,81 @@ ARMS = {"n": (0.0, 1.0), "e": (1.0, 0.0), "s": (0.0, -1.0), "w": (-1.0, 0.0)}
 
 def four_way_junction(
     arm_length: float = 150.0, lanes: int = 1, lane_width: float = 3.5, speed: float = 13.89,
-    name: str = "junction",
+    name: str = "junction", node_type: str = "traffic_light", major_arms: tuple[str, ...] = (),
+    options: tuple[str, ...] = (),
 ) -> NetworkSpec:
-    """Traffic-light junction ``c`` at the origin with four two-way arms ``n, e, s, w`` of
+    """Junction ``c`` of ``node_type`` at the origin with four two-way arms ``n, e, s, w`` of
     ``arm_length`` [m] and ``lanes`` lanes per direction. Edge ``f"{arm}_in"`` drives towards the
-    junction, ``f"{arm}_out"`` away from it; netconvert guesses the turns (no U-turns)."""
-    nodes = [NodeSpec("c", 0.0, 0.0, "traffic_light")]
+    junction, ``f"{arm}_out"`` away from it; netconvert guesses the turns (no U-turns). The edges of
+    ``major_arms`` get priority 2, the others 1 (the main road of a ``priority`` node). ``options``: extra
+    netconvert options (e.g. ``URBAN_OPTIONS``)."""
+    nodes = [NodeSpec("c", 0.0, 0.0, node_type)]
     edges = []
     for arm, (dx, dy) in ARMS.items():
+        priority = (2 if arm in major_arms else 1) if major_arms else None
         nodes.append(NodeSpec(arm, dx * arm_length, dy * arm_length, "dead_end"))
-        edges.append(EdgeSpec(f"{arm}_in", arm, "c", lanes, lane_width, speed))
-        edges.append(EdgeSpec(f"{arm}_out", "c", arm, lanes, lane_width, speed))
-    return NetworkSpec(name, nodes=tuple(nodes), edges=tuple(edges))
+        edges.append(EdgeSpec(f"{arm}_in", arm, "c", lanes, lane_width, speed, priority=priority))
+        edges.append(EdgeSpec(f"{arm}_out", "c", arm, lanes, lane_width, speed, priority=priority))
+    return NetworkSpec(name, nodes=tuple(nodes), edges=tuple(edges), options=options)
+
+
+CAR_CLASS = "passenger"
+"""SUMO's vehicle class of its default vehicle type, which every SUMO car of the benchmark copies."""
+
+
+def work_zone_road(
+    lanes: int = 2, length_before: float = 150.0, zone_length: float = 60.0, length_after: float = 200.0,
+    closed_lane: int = 0, lane_width: float = 3.5, speed: float = 13.89, name: str = "work_zone",
+) -> NetworkSpec:
+    """Straight one-way road along +x from (0, 0) with ``lanes`` lanes: edges ``before``, ``zone`` (length
+    ``zone_length`` [m], lane ``closed_lane`` closed to SUMO's cars, ``CAR_CLASS``, but still in the lane graph:
+    the cones that close it are scene objects) and ``after``; lane ``i`` continues into lane ``i``."""
+    x1, x2 = length_before, length_before + zone_length
+    return NetworkSpec(
+        name,
+        nodes=(NodeSpec("start", 0.0, 0.0), NodeSpec("zone_start", x1, 0.0), NodeSpec("zone_end", x2, 0.0),
+               NodeSpec("end", x2 + length_after, 0.0)),
+        edges=(
+            EdgeSpec("before", "start", "zone_start", lanes, lane_width, speed),
+            EdgeSpec("zone", "zone_start", "zone_end", lanes, lane_width, speed, disallow=((closed_lane, CAR_CLASS),)),
+            EdgeSpec("after", "zone_end", "end", lanes, lane_width, speed),
+        ),
+        connections=tuple(ConnectionSpec(a, b, i, i) for a, b in (("before", "zone"), ("zone", "after"))
+                          for i in range(lanes)),
+    )
+
+
+def grid_node(i: int, j: int) -> str:
+    """Node id of grid column ``i``, row ``j`` (``urban_grid``)."""
+    return f"j{i}{j}"
+
+
+def urban_grid(
+    columns: int = 2, rows: int = 2, spacing: float = 100.0, lanes: int = 1, lane_width: float = 3.5,
+    speed: float = 13.89, cycle: int = 40, name: str = "grid",
+) -> NetworkSpec:
+    """An urban grid of ``columns`` x ``rows`` four-way traffic-light junctions ``grid_node(i, j)``, i in 1 ..
+    ``columns``, j in 1 .. ``rows``, at (i, j) * ``spacing`` [m]: every row and column is a two-way street of
+    ``lanes`` lanes per direction (edge ``f"{a}_{b}"`` from node ``a`` to ``b``) running one block past the outer
+    junctions to a dead end (i or j = 0 or ``columns`` / ``rows`` + 1). No corners: netconvert rounds a two-street
+    corner with the lane's own tiny radius, which no car can follow. The traffic lights run a ``cycle`` [s] program
+    (netconvert's default of 90 s would leave a 15 s scenario at one red light); turning radius
+    ``URBAN_JUNCTION_RADIUS``; no U-turns."""
+    if columns < 1 or rows < 1:
+        raise ValueError(f"columns, rows: {columns} x {rows} must both be >= 1")
+    nodes, edges = [], []
+    for i in range(columns + 2):
+        for j in range(rows + 2):
+            inner_i, inner_j = 1 <= i <= columns, 1 <= j <= rows
+            if not (inner_i or inner_j):
+                continue  # a corner of the bounding box: no street reaches it
+            kind = "traffic_light" if inner_i and inner_j else "dead_end"
+            nodes.append(NodeSpec(grid_node(i, j), i * spacing, j * spacing, kind))
+            for di, dj in ((1, 0), (0, 1)):
+                # Streets run along the inner rows (j inner) and inner columns (i inner).
+                if (di and inner_j and i + 1 <= columns + 1) or (dj and inner_i and j + 1 <= rows + 1):
+                    a, b = grid_node(i, j), grid_node(i + di, j + dj)
+                    edges.append(EdgeSpec(f"{a}_{b}", a, b, lanes, lane_width, speed))
+                    edges.append(EdgeSpec(f"{b}_{a}", b, a, lanes, lane_width, speed))
+    return NetworkSpec(name, nodes=tuple(nodes), edges=tuple(edges),
+                       options=("--tls.cycle.time", str(cycle), *URBAN_OPTIONS))

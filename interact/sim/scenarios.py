@@ -8,15 +8,34 @@ traffic and resolves the behaviour per agent, deterministically from the seed.
 Scenario ids follow interPlan's token grammar (REFERENCE §4.2) behind the type name:
 ``<type>-d{l,m,h}-o{a,c,m}-g<lanes>-s<seed>[-t<seconds>]``, e.g. ``lane-change-dh-oc-g2-s7``: density
 low / medium / high, behaviour assertive / cautious / mixed, the goal lane ``<lanes>`` lanes to the left of the
-ego's, the seed, and the duration only where it differs from the type's default. ``parse_scenario_id`` and
-``scenario_spec`` invert ``scenario_id``.
+ego's (0: the route starts in the ego's lane), the seed, and the duration only where it differs from the type's
+default. ``parse_scenario_id`` and ``scenario_spec`` invert ``scenario_id``.
 
-Spawning (interPlan ``agents_modifier``, REFERENCE §4.4): along each spawn lane the bumper gaps (rear bumper of
-the leader to front bumper of the follower) are drawn from ``randrange(10, D)`` m with D = 100 / 50 / 33 for
-low / medium / high density; the ego is one member of its lane's platoon. Speeds follow interPlan's safe-gap
-rule (reaction time ~ N(0.25, 0.05) s >= 0.1 s, braking 2 m/s^2) plus N(0, 1) m/s noise, capped at the lane's
-speed limit and at ``INSERTION_MARGIN`` times SUMO's Krauss safe speed behind the leader, so that SUMO inserts
-every vehicle in the first step with its drawn speed (SUMO delays an insertion that is not safe).
+Types (``TYPES``; 20 s for lane changes, 15 s for the others, nuPlan's scenario length):
+
+* ``lane-change``: the ego's lane and the lanes to its left up to the goal lane end at a lane drop (interPlan's
+  lane-change categories).
+* ``merge``: the ego starts on the acceleration lane where an on-ramp joins a two-lane highway and must merge
+  into the dense highway traffic before the acceleration lane ends (g1).
+* ``unprotected-turn``: a left turn from the main road of a priority junction across the oncoming main-road
+  traffic, which has the right of way.
+* ``parked-vehicle``: a stopped vehicle in the ego's lane of a two-way road; passing it needs the oncoming lane
+  (interPlan's ``overtake_parked_vehicle``, with oncoming traffic).
+* ``jaywalker``: a pedestrian crosses a two-way road mid-block once the ego is within 50 m
+  (``interact.sim.objects``; interPlan's ``jaywalking_pedestrian``).
+* ``construction``: cones (static objects) close the ego's lane of a two-lane road over a stretch that SUMO's
+  cars may not use either (interPlan's ``approaching_construction_zone``).
+* ``nominal``: an urban grid of traffic-light junctions; the ego and every agent follow random routes.
+
+In ``OBSTACLE_TYPES`` the spec names its obstacles (``ScenarioSpec.obstacle_ids``) for interPlan's
+"passes the obstacle" term (``interact.sim.metrics.passes_obstacle``).
+
+Spawning (interPlan ``agents_modifier``, REFERENCE §4.4): along each spawn lane of each ``TrafficSpec`` the bumper
+gaps (rear bumper of the leader to front bumper of the follower) are drawn from ``randrange(10, D)`` m with D = 100
+/ 50 / 33 for low / medium / high density; the ego is one member of its lane's platoon. Speeds follow interPlan's
+safe-gap rule (reaction time ~ N(0.25, 0.05) s >= 0.1 s, braking 2 m/s^2) plus N(0, 1) m/s noise, capped at the
+lane's speed limit and at ``INSERTION_MARGIN`` times SUMO's Krauss safe speed behind the leader, so that SUMO
+inserts every vehicle in the first step with its drawn speed (SUMO delays an insertion that is not safe).
 
 Suite version: ``SUITE_VERSION``; bump it whenever a spec or the spawning changes, since results of different
 versions are not comparable.
@@ -24,14 +43,16 @@ versions are not comparable.
 
 from __future__ import annotations
 
+import dataclasses
 import re
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from interact.core.geometry import interpolate_polyline, polyline_arclength
-from interact.core.roadmap import RoadMap
+from interact.core.roadmap import LaneKind, RoadMap
 from interact.core.timing import DT
 from interact.core.types import VehicleParams
 from interact.sim.behaviours import (
@@ -43,11 +64,24 @@ from interact.sim.behaviours import (
     behaviour_vtype,
 )
 from interact.sim.engine import EgoStart, ScenarioRun, VehicleSpec, VehicleTypeSpec
-from interact.sim.network import NetworkSpec, build_network, lane_drop_highway
+from interact.sim.network import (
+    URBAN_OPTIONS,
+    EdgeSpec,
+    NetworkSpec,
+    build_network,
+    four_way_junction,
+    lane_drop_highway,
+    on_ramp_highway,
+    two_way_road,
+    urban_grid,
+    work_zone_road,
+)
+from interact.sim.objects import CONE_SIZE, Jaywalker, StaticObject
 from interact.sim.sumo_map import road_map_from_net
 
-SUITE_VERSION = 1
-"""Version of the suites and the spawning rule."""
+SUITE_VERSION = 2
+"""Version of the suites and the spawning rule (2: the six special / nominal types, traffic in several groups,
+runs end at the goal)."""
 
 DENSITY_MAX_GAP = {"l": 100, "m": 50, "h": 33}
 """interPlan's upper bound D [m] of the bumper gaps ``randrange(10, D)`` per density (REFERENCE §4.4)."""
@@ -67,8 +101,15 @@ SUMO_TAU = 1.0
 INSERTION_MARGIN = 0.9
 """Fraction of SUMO's Krauss safe speed a spawned vehicle may drive, so that SUMO's insertion check passes."""
 
-TYPE_DEFAULT_DURATION = {"lane-change": 20.0}
+TYPES = ("lane-change", "merge", "unprotected-turn", "parked-vehicle", "jaywalker", "construction", "nominal")
+TYPE_DEFAULT_DURATION = {t: 20.0 if t == "lane-change" else 15.0 for t in TYPES}
 """Default duration [s] per scenario type (ids name the duration only where it differs)."""
+TYPE_GOAL_LANES = {t: (1, 2) if t == "lane-change" else (1,) if t == "merge" else (0,) for t in TYPES}
+"""The goal-lane counts (``g<n>``) a type allows."""
+OBSTACLE_TYPES = ("parked-vehicle", "jaywalker", "construction")
+"""Types scored with interPlan's "passes the obstacle" term."""
+SPECIAL_SUITE_SIZE = 10
+"""Scenarios per suite of the six 15 s types."""
 
 LANE_CHANGE_SPEED = 16.67
 """Speed limit [m/s] (60 km/h) of the lane-change networks."""
@@ -88,19 +129,77 @@ to insert a vehicle that has too little road left for its required lane changes 
 changes required"; observed with SUMO 1.28 below ~2.5 s per change)."""
 GOAL_AFTER_DROP = 50.0
 """The goal point lies this far [m] along the goal lane behind the drop."""
+JUNCTION_MARGIN = 25.0
+"""No agent is spawned within this distance [m] of a lane's end at a junction (SUMO inserts a vehicle only where
+it can still stop for the junction)."""
+
+MERGE_SPEED, RAMP_SPEED = 25.0, 16.67
+"""Speed limits [m/s] of the merge network's highway (90 km/h) and on-ramp (60 km/h)."""
+MERGE_BEFORE, MERGE_LENGTH, MERGE_AFTER, RAMP_LENGTH = 250.0, 200.0, 250.0, 150.0
+"""Lengths [m] of the merge network's highway before the ramp joins, acceleration lane, highway after it, ramp."""
+MERGE_FEED_GAP = 120.0
+"""Gap [m] between the spawned highway traffic before the merge and the merge edge (``merge_spec``)."""
+MERGE_EGO_POSITION = 15.0
+"""The ego's start [m along the acceleration lane ``merge_lane_0``]: ~180 m left to merge."""
+
+URBAN_SPEED = 13.89
+"""Speed limit [m/s] (50 km/h) of the urban networks (junction, two-way road, work zone, grid)."""
+TURN_ARM = 150.0
+"""Arm length [m] of the unprotected-turn junction."""
+MINOR_ROAD_MARGIN = 60.0
+"""No agent is spawned within this distance [m] of a minor road's junction."""
+TURN_EGO_POSITION = 85.0
+"""The ego's start [m along ``w_in_0``], ~55 m before the junction."""
+TURN_GOAL = 40.0
+"""The goal [m along the turn's target lane ``n_out_0``]."""
+
+ROAD_LENGTH = 400.0
+"""Length [m] of the two-way road of the parked-vehicle and jaywalker scenarios."""
+ROAD_EGO_POSITION = 40.0
+"""The ego's start [m along ``east_0``] on the two-way road."""
+PARKED_DISTANCE = (50.0, 70.0)
+"""Range [m] of the gap from the ego's front bumper to the parked vehicle's rear (one value per seed)."""
+ROAD_GOAL = 220.0
+"""The goal [m along ``east_0``] of the two-way road scenarios, well past the obstacle."""
+JAYWALKER_DISTANCE = (100.0, 120.0)
+"""Range [m] of the jaywalker's crossing point ahead of the ego's start."""
+CURB_OFFSET = 1.5
+"""A jaywalker starts and ends this far [m] beyond the road's outer lane borders."""
+
+ZONE_BEFORE, ZONE_LENGTH, ZONE_AFTER = 150.0, 60.0, 200.0
+"""Lengths [m] of the work-zone road: before the zone, the zone (lane 0 closed by cones), after it."""
+ZONE_EGO_POSITION = 60.0
+"""The ego's start [m along ``before_0``], 90 m before the cones."""
+CONE_TAPER, CONE_SPACING = 15.0, 5.0
+"""Length [m] of the cone taper that closes lane 0 and spacing [m] of the cones along the zone."""
+ZONE_GOAL = 60.0
+"""The goal [m along ``after_0``] behind the zone."""
+
+GRID_SIZE, GRID_SPACING = 2, 100.0
+"""The nominal grid: junctions per side and their spacing [m]."""
+GRID_ROUTE_EDGES = 3
+"""Streets of each random route in the grid (the first included)."""
+GRID_EGO_POSITION = 15.0
+"""The ego's start [m along the first lane of its route]."""
+GRID_GOAL = 40.0
+"""The goal [m along the last lane of the ego's route]."""
+GRID_LANE_LENGTH = 77.0
+"""Length [m] of a grid street's lane between the junctions (100 m spacing, ``URBAN_JUNCTION_RADIUS``)."""
 
 
 @dataclass(frozen=True)
 class TrafficSpec:
-    """Where traffic is spawned: on SUMO lane ``lanes[i]`` between ``start`` and ``ends[i]`` [m along the lane,
-    bumper positions]; every agent follows the edge ``route`` with vehicle type ``vtype`` (its id gets the
-    behaviour suffix, ``behaviours.behaviour_vtype``)."""
+    """Where traffic is spawned: on SUMO lane ``lanes[i]`` (all on the edge ``route[0]``) between ``start`` and
+    ``ends[i]`` [m along the lane, bumper positions]; every agent follows the edge ``route`` with vehicle type
+    ``vtype`` (its id gets the behaviour suffix, ``behaviours.behaviour_vtype``); speeds are capped at ``speed``
+    [m/s] (None: the ego's start speed, the ego lane's limit)."""
 
     lanes: tuple[str, ...]
     start: float
     ends: tuple[float, ...]
     route: tuple[str, ...]
     vtype: VehicleTypeSpec = VehicleTypeSpec()
+    speed: float | None = None
 
     def __post_init__(self) -> None:
         if len(self.ends) != len(self.lanes):
@@ -120,14 +219,15 @@ class ScenarioKey:
     duration: float
 
     def __post_init__(self) -> None:
-        if self.type not in TYPE_DEFAULT_DURATION:
-            raise ValueError(f"type: {self.type!r} is not one of {tuple(TYPE_DEFAULT_DURATION)}")
+        if self.type not in TYPES:
+            raise ValueError(f"type: {self.type!r} is not one of {TYPES}")
         if self.density not in DENSITY_MAX_GAP:
             raise ValueError(f"density: {self.density!r} is not one of {tuple(DENSITY_MAX_GAP)}")
         if self.behaviour not in BEHAVIOUR_CODES:
             raise ValueError(f"behaviour: {self.behaviour!r} is not one of {tuple(BEHAVIOUR_CODES)}")
-        if self.goal_lanes not in (1, 2):
-            raise ValueError(f"goal_lanes: {self.goal_lanes} must be 1 or 2")
+        if self.goal_lanes not in TYPE_GOAL_LANES[self.type]:
+            raise ValueError(f"goal_lanes: {self.goal_lanes} must be one of {TYPE_GOAL_LANES[self.type]} for "
+                             f"{self.type!r}")
         if self.seed < 0 or not self.duration > 0:
             raise ValueError(f"seed {self.seed} must be >= 0 and duration {self.duration} > 0 [s]")
 
@@ -135,15 +235,29 @@ class ScenarioKey:
 @dataclass(frozen=True)
 class ScenarioSpec:
     """One scenario, declaratively: ``key`` (id parts), ``network``, the ego's ``ego_start`` (its speed is the
-    upper bound; ``make_run`` lowers it to fit the platoon), the first lane of the goal route ``goal_lane`` (the
-    route follows its successors), the ``traffic`` and the suite ``version``."""
+    upper bound; ``make_run`` lowers it to fit the platoon), the first lane of the goal route ``goal_lane``, the
+    route's streets ``ego_route`` (edge ids from ``goal_lane``'s edge; empty: the route follows first successors),
+    the goal ``goal_position`` [m along the route's last lane], the ``traffic`` groups, the ``parked`` vehicles,
+    the ``statics`` (cones), the ``pedestrians`` and the suite ``version``."""
 
     key: ScenarioKey
     network: NetworkSpec
     ego_start: EgoStart
     goal_lane: str
-    traffic: TrafficSpec
+    traffic: tuple[TrafficSpec, ...]
+    ego_route: tuple[str, ...] = ()
+    goal_position: float = GOAL_AFTER_DROP
+    parked: tuple[VehicleSpec, ...] = ()
+    statics: tuple[StaticObject, ...] = ()
+    pedestrians: tuple[Jaywalker, ...] = ()
     version: int = SUITE_VERSION
+
+    @property
+    def obstacle_ids(self) -> tuple[str, ...]:
+        """The agent ids of the obstacle the ego must pass (``OBSTACLE_TYPES``; empty for the other types)."""
+        if self.key.type not in OBSTACLE_TYPES:
+            return ()
+        return (*(v.id for v in self.parked), *(o.id for o in self.statics), *(p.id for p in self.pedestrians))
 
     @property
     def id(self) -> str:
@@ -179,7 +293,7 @@ def parse_scenario_id(sid: str) -> ScenarioKey:
     if m is None:
         raise ValueError(f"scenario id {sid!r} does not match <type>-d<l|m|h>-o<a|c|m>-g<n>-s<seed>[-t<s>]")
     kind = m["type"]
-    if kind not in TYPE_DEFAULT_DURATION:
+    if kind not in TYPES:
         raise ValueError(f"scenario id {sid!r}: unknown type {kind!r}")
     duration = float(m["duration"]) if m["duration"] else TYPE_DEFAULT_DURATION[kind]
     try:
@@ -202,10 +316,152 @@ def lane_change_spec(key: ScenarioKey) -> ScenarioSpec:
                  if i < key.goal_lanes else LANE_CHANGE_BEFORE - SPAWN_END_MARGIN for i in range(lanes_before))
     traffic = TrafficSpec(tuple(f"before_{i}" for i in range(lanes_before)), 0.0, ends, ("before", "after"))
     return ScenarioSpec(key, net, EgoStart("before_0", LANE_CHANGE_EGO_POSITION, LANE_CHANGE_SPEED),
-                        f"before_{key.goal_lanes}", traffic)
+                        f"before_{key.goal_lanes}", (traffic,))
 
 
-_BUILDERS = {"lane-change": lane_change_spec}
+def _seed_rng(key: ScenarioKey, purpose: int) -> np.random.Generator:
+    """A generator for the scenario layout (obstacle positions, routes), independent of the spawning draws."""
+    return np.random.default_rng([SUITE_VERSION, key.seed, purpose])
+
+
+def merge_spec(key: ScenarioKey) -> ScenarioSpec:
+    """A merge: ``interact.sim.network.on_ramp_highway`` with two highway lanes; the ego starts on the acceleration
+    lane ``merge_lane_0`` (the ramp's continuation, which ends after ``MERGE_LENGTH``); the goal route is the
+    highway's right lane from ``merge_lane_1`` on. Traffic on both highway lanes before and along the merge, on the
+    acceleration lane with the ego and on the ramp behind it. The highway traffic before the merge keeps
+    ``MERGE_FEED_GAP`` to the merge edge: SUMO inserts a vehicle only if its follower, even on the previous edge, can
+    brake for it, and the free-flowing highway traffic could not brake for the slower platoon along the merge."""
+    net = on_ramp_highway(2, MERGE_BEFORE, MERGE_LENGTH, MERGE_AFTER, RAMP_LENGTH, speed=MERGE_SPEED,
+                          ramp_speed=RAMP_SPEED, name="on_ramp_2")
+    merge_end = MERGE_LENGTH - DROP_JUNCTION_MARGIN
+    route = ("merge_lane", "main_out")
+    traffic = (
+        TrafficSpec(("main_in_0", "main_in_1"), 0.0, (MERGE_BEFORE - MERGE_FEED_GAP,) * 2,
+                    ("main_in", *route), speed=MERGE_SPEED),
+        TrafficSpec(("merge_lane_0", "merge_lane_1", "merge_lane_2"), 0.0,
+                    (merge_end - LANE_CHANGE_ROOM, merge_end - SPAWN_END_MARGIN, merge_end - SPAWN_END_MARGIN),
+                    route, speed=MERGE_SPEED),
+        TrafficSpec(("ramp_0",), 0.0, (RAMP_LENGTH - 2 * JUNCTION_MARGIN,), ("ramp", *route), speed=RAMP_SPEED),
+    )
+    return ScenarioSpec(key, net, EgoStart("merge_lane_0", MERGE_EGO_POSITION, RAMP_SPEED), "merge_lane_1",
+                        traffic)
+
+
+def unprotected_turn_spec(key: ScenarioKey) -> ScenarioSpec:
+    """An unprotected left turn: ``four_way_junction`` as a priority junction whose main road runs west-east; the
+    ego comes from the west (``w_in_0``) and turns left into ``n_out`` across the oncoming main-road traffic from
+    the east, which has the right of way. Traffic: the ego's platoon (straight on), the oncoming stream (straight
+    on) and the minor road from the south (turning left, yielding to both; spawned ``MINOR_ROAD_MARGIN`` before the
+    junction, since SUMO inserts a car on a minor road only where it can stop before the junction)."""
+    net = four_way_junction(TURN_ARM, speed=URBAN_SPEED, name="priority_junction", node_type="priority",
+                            major_arms=("w", "e"), options=URBAN_OPTIONS)
+    end = TURN_ARM - JUNCTION_MARGIN
+    traffic = (
+        TrafficSpec(("w_in_0",), 0.0, (end,), ("w_in", "e_out")),
+        TrafficSpec(("e_in_0",), 0.0, (end,), ("e_in", "w_out")),
+        TrafficSpec(("s_in_0",), 0.0, (TURN_ARM - MINOR_ROAD_MARGIN,), ("s_in", "w_out")),
+    )
+    return ScenarioSpec(key, net, EgoStart("w_in_0", TURN_EGO_POSITION, URBAN_SPEED), "w_in_0", traffic,
+                        ego_route=("w_in", "n_out"), goal_position=TURN_GOAL)
+
+
+def _two_way_traffic(vehicle: VehicleParams) -> tuple[TrafficSpec, ...]:
+    """Traffic of the two-way road: the ego's lane only behind the ego (nothing between it and the obstacle) and
+    the oncoming lane along its whole length."""
+    ego_front = ROAD_EGO_POSITION + vehicle.front_length
+    return (TrafficSpec(("east_0",), 0.0, (ego_front,), ("east",)),
+            TrafficSpec(("west_0",), 0.0, (ROAD_LENGTH - SPAWN_END_MARGIN,), ("west",)))
+
+
+def parked_vehicle_spec(key: ScenarioKey) -> ScenarioSpec:
+    """A parked vehicle on ``two_way_road``: it stands in the ego's lane ``east_0`` ``PARKED_DISTANCE`` ahead of
+    the ego; passing it needs the oncoming lane ``west_0``, which carries traffic of the density."""
+    vehicle = VehicleParams()
+    gap = float(_seed_rng(key, 1).uniform(*PARKED_DISTANCE))
+    car = VehicleTypeSpec()
+    front = ROAD_EGO_POSITION + vehicle.front_length + gap + car.length
+    parked = VehicleSpec("parked_0", ("east",), 0, front, 0.0, vtype=dataclasses.replace(car, id="parked"),
+                         parked=True)
+    return ScenarioSpec(key, two_way_road(ROAD_LENGTH, speed=URBAN_SPEED, name="two_way_400"),
+                        EgoStart("east_0", ROAD_EGO_POSITION, URBAN_SPEED), "east_0", _two_way_traffic(vehicle),
+                        goal_position=ROAD_GOAL, parked=(parked,))
+
+
+def jaywalker_spec(key: ScenarioKey) -> ScenarioSpec:
+    """A jaywalker on ``two_way_road``: a pedestrian crosses both lanes at right angles ``JAYWALKER_DISTANCE`` ahead
+    of the ego's start, from the ego's right (odd seeds) or left (even seeds), released when the ego is within
+    50 m (``interact.sim.objects``)."""
+    rng = _seed_rng(key, 1)
+    x = ROAD_EGO_POSITION + float(rng.uniform(*JAYWALKER_DISTANCE))
+    curb = 3.5 + CURB_OFFSET  # one lane each way, the centre line at y = 0
+    y0, y1 = (-curb, curb) if key.seed % 2 else (curb, -curb)
+    walker = Jaywalker("jaywalker_0", (x, y0), (x, y1))
+    return ScenarioSpec(key, two_way_road(ROAD_LENGTH, speed=URBAN_SPEED, name="two_way_400"),
+                        EgoStart("east_0", ROAD_EGO_POSITION, URBAN_SPEED), "east_0", _two_way_traffic(VehicleParams()),
+                        goal_position=ROAD_GOAL, pedestrians=(walker,))
+
+
+def construction_cones(lane_width: float = 3.5) -> tuple[StaticObject, ...]:
+    """Cones closing lane 0 of ``work_zone_road`` (2 lanes, lane 0 centred at y = -1.5 lane widths): a taper over
+    ``CONE_TAPER`` from the lane's right border to its left border at the zone's start, then a line along the left
+    border every ``CONE_SPACING`` to the zone's end (cone centres half a cone inside the lane)."""
+    inner = -lane_width + 0.5 * CONE_SIZE + 0.05
+    outer = -2.0 * lane_width + 0.5 * CONE_SIZE + 0.05
+    taper = np.linspace(0.0, 1.0, int(CONE_TAPER / CONE_SPACING) + 2)
+    heading = float(np.arctan2(inner - outer, CONE_TAPER))
+    xy = [(ZONE_BEFORE + f * CONE_TAPER, outer + f * (inner - outer)) for f in taper]
+    xy += [(x, inner) for x in np.arange(ZONE_BEFORE + CONE_TAPER + CONE_SPACING, ZONE_BEFORE + ZONE_LENGTH + 1e-6,
+                                         CONE_SPACING)]
+    return tuple(StaticObject(f"cone_{i}", float(x), float(y), heading if i < len(taper) else 0.0)
+                 for i, (x, y) in enumerate(xy))
+
+
+def construction_spec(key: ScenarioKey) -> ScenarioSpec:
+    """A construction zone on ``work_zone_road``: cones close the ego's lane 0 over the zone (``construction_cones``),
+    where the network closes it to SUMO's cars too; the map keeps the lane, so the route runs through the cones and
+    the ego must pass them in lane 1, which carries traffic of the density."""
+    net = work_zone_road(2, ZONE_BEFORE, ZONE_LENGTH, ZONE_AFTER, 0, speed=URBAN_SPEED, name="work_zone_2")
+    ego_front = ZONE_EGO_POSITION + VehicleParams().front_length
+    traffic = (TrafficSpec(("before_0",), 0.0, (ego_front,), ("before", "zone", "after")),
+               TrafficSpec(("before_1",), 0.0, (ZONE_BEFORE - SPAWN_END_MARGIN,), ("before", "zone", "after")))
+    return ScenarioSpec(key, net, EgoStart("before_0", ZONE_EGO_POSITION, URBAN_SPEED), "before_0", traffic,
+                        goal_position=ZONE_GOAL, statics=construction_cones())
+
+
+def grid_route(rng: np.random.Generator, net: NetworkSpec, first: EdgeSpec, streets: int) -> tuple[str, ...]:
+    """A random walk of up to ``streets`` edge ids of ``net`` from the street ``first``: at each node any outgoing
+    street but the U-turn, uniformly; it ends early at a dead end."""
+    route = [first]
+    while len(route) < streets:
+        here = route[-1]
+        nxt = [e for e in net.edges if e.from_node == here.to_node and e.to_node != here.from_node]
+        if not nxt:
+            break
+        route.append(nxt[int(rng.integers(len(nxt)))])
+    return tuple(e.id for e in route)
+
+
+def nominal_spec(key: ScenarioKey) -> ScenarioSpec:
+    """Nominal urban driving on ``urban_grid`` (2 x 2 traffic-light junctions): the ego starts on a random street
+    into a junction and follows a random route of ``GRID_ROUTE_EDGES`` streets; every street carries a platoon of
+    the density, each with its own random route."""
+    rng = _seed_rng(key, 1)
+    net = urban_grid(GRID_SIZE, GRID_SIZE, GRID_SPACING, speed=URBAN_SPEED, name="grid_2x2")
+    junctions = {n.id for n in net.nodes if n.type == "traffic_light"}
+    entries = [e for e in net.edges if e.to_node in junctions]
+    ego_street = entries[int(rng.integers(len(entries)))]
+    ego_route = grid_route(rng, net, ego_street, GRID_ROUTE_EDGES)
+    traffic = tuple(
+        TrafficSpec((f"{route[0]}_0",), 0.0, (GRID_LANE_LENGTH - JUNCTION_MARGIN,), route)
+        for route in (ego_route if street == ego_street else grid_route(rng, net, street, GRID_ROUTE_EDGES)
+                      for street in net.edges))
+    return ScenarioSpec(key, net, EgoStart(f"{ego_route[0]}_0", GRID_EGO_POSITION, URBAN_SPEED), f"{ego_route[0]}_0",
+                        traffic, ego_route=ego_route, goal_position=GRID_GOAL)
+
+
+_BUILDERS = {"lane-change": lane_change_spec, "merge": merge_spec, "unprotected-turn": unprotected_turn_spec,
+             "parked-vehicle": parked_vehicle_spec, "jaywalker": jaywalker_spec, "construction": construction_spec,
+             "nominal": nominal_spec}
 
 
 def scenario_spec(key: ScenarioKey | str) -> ScenarioSpec:
@@ -232,9 +488,25 @@ def _smoke_suite() -> tuple[ScenarioSpec, ...]:
                  for i, (d, b, g) in enumerate(combos))
 
 
+SPECIAL_SEED_BASE = {"merge": 101, "unprotected-turn": 201, "parked-vehicle": 301, "jaywalker": 401,
+                     "construction": 501, "nominal": 601}
+"""First seed of each 15 s suite (seeds differ across all suites)."""
+
+
+def _special_suite(kind: str) -> tuple[ScenarioSpec, ...]:
+    """``SPECIAL_SUITE_SIZE`` scenarios of ``kind``: densities cycle l, m, h (merge: m, h, into dense traffic),
+    behaviours a, c, m every three scenarios, so that every density meets every behaviour; consecutive seeds."""
+    densities = "mh" if kind == "merge" else "lmh"
+    goal = TYPE_GOAL_LANES[kind][0]
+    return tuple(_BUILDERS[kind](ScenarioKey(kind, densities[n % len(densities)], "acm"[(n // 3) % 3], goal,
+                                             SPECIAL_SEED_BASE[kind] + n, TYPE_DEFAULT_DURATION[kind]))
+                 for n in range(SPECIAL_SUITE_SIZE))
+
+
 _LANE_CHANGE = _lane_change_suite()
 SUITES: dict[str, tuple[ScenarioSpec, ...]] = {
     "lane-change": _LANE_CHANGE,
+    **{kind: _special_suite(kind) for kind in SPECIAL_SEED_BASE},
     "smoke": _smoke_suite(),
     # `interact demo`: two lane-change scenarios per density (one and two lanes to the goal), a few minutes.
     "demo": tuple(_LANE_CHANGE[i] for i in (0, 1, 10, 11, 20, 21)),
@@ -296,25 +568,27 @@ def _platoon_positions(rng: np.random.Generator, start: float, end: float, lengt
 
 
 def spawn_traffic(spec: ScenarioSpec, vehicle: VehicleParams | None = None) -> Spawned:
-    """The traffic of ``spec`` (module docstring), deterministic per seed. Lanes in ``spec.traffic.lanes`` order,
-    each from its front vehicle backwards (a follower's speed is capped behind its leader's); on the ego's lane
-    the ego (``vehicle``, default ``VehicleParams()``) takes one slot and gets its speed by the same rule (interPlan
-    resets the ego's speed to fit the platoon). Every speed is capped at ``spec.ego_start.speed``, the lane's
-    limit."""
+    """The traffic of ``spec`` (module docstring), deterministic per seed. Groups in ``spec.traffic`` order and in
+    each its lanes in order (vehicle ids ``car_<n>_<k>``, n counting the lanes over all groups), each lane from its
+    front vehicle backwards (a follower's speed is capped behind its leader's); on the ego's lane the ego
+    (``vehicle``, default ``VehicleParams()``) takes one slot and gets its speed by the same rule (interPlan resets
+    the ego's speed to fit the platoon). Speeds are capped at the group's ``speed``. The parked vehicles follow the
+    spawned traffic."""
     vehicle = VehicleParams() if vehicle is None else vehicle
     rng = np.random.default_rng([SUITE_VERSION, spec.key.seed])
-    t = spec.traffic
     max_gap = DENSITY_MAX_GAP[spec.key.density]
     behaviour = BEHAVIOUR_CODES[spec.key.behaviour]
-    limit = spec.ego_start.speed
     traffic: list[VehicleSpec] = []
-    ego_speed = limit
-    for lane_index, lane in enumerate(t.lanes):
+    ego_speed = spec.ego_start.speed
+    lanes = [(t, lane) for t in spec.traffic for lane in t.lanes]
+    for lane_index, (t, lane) in enumerate(lanes):
+        limit = spec.ego_start.speed if t.speed is None else t.speed
+        end = t.ends[t.lanes.index(lane)]
         ego = None
         if lane == spec.ego_start.lane_id:
             p = spec.ego_start.position
             ego = (p - vehicle.rear_length, p + vehicle.front_length)
-        fronts, ego_slot = _platoon_positions(rng, t.start, t.ends[lane_index], t.vtype.length, max_gap, ego)
+        fronts, ego_slot = _platoon_positions(rng, t.start, end, t.vtype.length, max_gap, ego)
         speeds = [0.0] * len(fronts)
         for k in range(len(fronts) - 1, -1, -1):
             if k == len(fronts) - 1:
@@ -334,7 +608,7 @@ def spawn_traffic(spec: ScenarioSpec, vehicle: VehicleParams | None = None) -> S
                 mode = CAUTIOUS if rng.random() < MIXED_CAUTIOUS_PROBABILITY else ASSERTIVE
             traffic.append(VehicleSpec(f"car_{lane_index}_{k}", t.route, int(lane.rsplit("_", 1)[1]), front, speed,
                                        vtype=behaviour_vtype(mode, t.vtype)))
-    return Spawned(tuple(traffic), ego_speed)
+    return Spawned((*traffic, *spec.parked), ego_speed)
 
 
 # ---------------------------------------------------------------------------------------------- runs
@@ -346,17 +620,52 @@ def route_from(road: RoadMap, lane_id: str) -> tuple[str, ...]:
     return tuple(chain)
 
 
+def _edge(lane_id: str) -> str:
+    return lane_id.rsplit("_", 1)[0]
+
+
+def lane_route(road: RoadMap, lane_id: str, edges: tuple[str, ...]) -> tuple[str, ...]:
+    """The lane chain from ``lane_id`` (on ``edges[0]``) through the streets ``edges``: from each street to a lane
+    of the next one through junction connectors (breadth first). ``ValueError`` if a street is not reachable."""
+    if _edge(lane_id) != edges[0]:
+        raise ValueError(f"lane {lane_id!r} is not on the route's first edge {edges[0]!r}")
+    chain = [lane_id]
+    for edge in edges[1:]:
+        queue, parent = deque([chain[-1]]), {chain[-1]: None}
+        found = None
+        while queue and found is None:
+            here = queue.popleft()
+            for nxt in road.lanes[here].successors:
+                if nxt in parent:
+                    continue
+                parent[nxt] = here
+                if _edge(nxt) == edge:
+                    found = nxt
+                    break
+                if road.lanes[nxt].kind == LaneKind.CONNECTOR:
+                    queue.append(nxt)
+        if found is None:
+            raise ValueError(f"edge {edge!r} is not reachable from lane {chain[-1]!r}")
+        path = [found]
+        while parent[path[-1]] != chain[-1]:
+            path.append(parent[path[-1]])
+        chain.extend(reversed(path))
+    return tuple(chain)
+
+
 def make_run(spec: ScenarioSpec, out_dir: str | Path, vehicle: VehicleParams | None = None) -> ScenarioRun:
     """Build ``spec`` into a ``ScenarioRun``: the net in ``out_dir`` (netconvert), the goal route from
-    ``spec.goal_lane`` (first successors), the goal point ``GOAL_AFTER_DROP`` m along the route's last lane, the
-    spawned traffic and the ego's start at its fitted speed."""
+    ``spec.goal_lane`` (through ``spec.ego_route``, else first successors), the goal point ``spec.goal_position``
+    m along the route's last lane, the spawned traffic and parked vehicles, the ego's start at its fitted speed,
+    the cones and the jaywalkers."""
     vehicle = VehicleParams() if vehicle is None else vehicle
     net = build_network(spec.network, out_dir)
     road = road_map_from_net(net)
-    route = route_from(road, spec.goal_lane)
+    route = lane_route(road, spec.goal_lane, spec.ego_route) if spec.ego_route else route_from(road, spec.goal_lane)
     line = road.lanes[route[-1]].centerline
-    (gx, gy), _ = interpolate_polyline(line, polyline_arclength(line), GOAL_AFTER_DROP)
+    (gx, gy), _ = interpolate_polyline(line, polyline_arclength(line), spec.goal_position)
     spawned = spawn_traffic(spec, vehicle)
     start = EgoStart(spec.ego_start.lane_id, spec.ego_start.position, spawned.ego_speed)
     return ScenarioRun(net, spawned.traffic, start, route, spec.steps, seed=spec.key.seed,
-                       goal_xy=(float(gx), float(gy)), vehicle=vehicle, scenario_id=spec.id)
+                       goal_xy=(float(gx), float(gy)), vehicle=vehicle, scenario_id=spec.id, statics=spec.statics,
+                       pedestrians=spec.pedestrians)

@@ -1,0 +1,417 @@
+"""The SMART-style next-token traffic model, in one file (REFERENCE_smart.md §2).
+
+Shapes: B scenes (or anchors x samples), A agents, T token steps, M map segments, h = ``hidden``, N the largest
+vocabulary, W = ``time_span``. Inputs per agent and token step: the reconstructed pose (x, y, theta) [m, rad]
+(world frame: it only enters through relative features), the token id of the motion that ended there (-1:
+unknown), validity; per agent its vocabulary type, ``AgentType`` and box size. The map is segments with a
+pose and two local points (``tokenizer.map_segments``).
+
+Network (pre-LayerNorm transformer blocks with dense, padded, masked attention over the k nearest sources):
+
+* agent input  x = MLP(final box corners of the token) + Fourier(|motion|, angle(motion) - heading)
+  + type embedding + Linear(length, width): a function of the token only, so the whole table is embedded once;
+* map encoder: ``map_layers`` self-attention blocks over the ``map_neighbours`` nearest segments within
+  ``map_radius``;
+* ``agent_layers`` x [temporal attention over the agent's own last W steps (causal: w = 0..W-1 steps back),
+  map -> agent attention (``map_agent_neighbours`` nearest segments within ``map_agent_radius``),
+  agent <-> agent attention at the same step (``agent_neighbours`` nearest within ``agent_radius``)];
+* next-token head MLP -> N logits, entries past the agent type's vocabulary masked.
+
+Every relation between a destination (agent or segment) at pose (p_d, theta_d) and a source at (p_s, theta_s)
+enters as an embedding r (Fourier features + MLP) of ``[|p_s - p_d| / 10 m, cos, sin of the bearing of
+R(-theta_d)(p_s - p_d), cos, sin of theta_s - theta_d]`` (+ steps back for the temporal relation), added to the
+keys and values: k = W_k x_s + W_kr r, v = W_v x_s + W_vr r. All features are relative to the destination's
+frame, so the logits are invariant to a global rotation and translation of the scene; no absolute coordinate
+enters the network.
+
+``forward`` runs a whole sequence (training, history prefill); ``step`` runs one new token step against a
+``Cache`` of the previous W steps' keys and values per layer (plus the map's, encoded once), which gives the
+same features as ``forward`` on the full sequence.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from interact.prediction.smart.tokenizer import VOCAB_TYPES, TokenizerConfig, box_corners
+
+NEG = -1e9
+"""Logit of masked entries: finite, so that an all-masked attention row stays finite (and is zeroed)."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Model sizes. SMART-tiny (7 M) has hidden 128, 6 agent / 3 map layers; CAT-K's SMART-nano (1.2 M)
+    hidden 64, 4 heads, 4 agent / 2 map layers. Our defaults follow nano: the 5 ms per token step budget for
+    5 anchors x 41 agents on a 2-core CPU is dominated by the number of torch ops, not by FLOPs."""
+
+    hidden: int = 64
+    """Feature width h (SMART-nano 64)."""
+    heads: int = 4
+    """Attention heads (SMART-nano 4)."""
+    map_layers: int = 2
+    """Map self-attention blocks (SMART-nano 2)."""
+    agent_layers: int = 3
+    """Agent layers, each temporal + map->agent + agent<->agent attention. Our choice: 3 (SMART-nano 4), for
+    the per-step latency budget."""
+    fourier_bands: int = 8
+    """Learnable frequencies per relative feature. Our choice: 8 instead of SMART's 64; the relations are
+    three or four smooth scalars and the embedding is the largest per-pair cost."""
+    rel_dim: int = 16
+    """R: width of the relation embeddings. Our choice: every attention layer touches it once per pair and
+    head (SMART projects a 128-wide embedding per pair and layer, affordable on a GPU only)."""
+    dropout: float = 0.1
+    """Dropout on attention and feed-forward outputs (SMART 0.1)."""
+    time_span: int = 4
+    """W: token steps of the temporal window incl. the current one, 2 s (SMART-nano time_span 20 at 10 Hz)."""
+    map_radius: float = 10.0
+    """Segment <-> segment radius [m] (SMART pl2pl 10 m)."""
+    map_neighbours: int = 16
+    """Nearest segments per segment. Our choice (SMART caps at 100): dense padded attention on a CPU."""
+    map_agent_radius: float = 30.0
+    """Map -> agent radius [m] (SMART pl2a 30 m)."""
+    map_agent_neighbours: int = 12
+    """Nearest segments per agent. Our choice: the own lane and its neighbours ~10 m ahead and behind; more
+    cost latency in every layer and step."""
+    agent_radius: float = 50.0
+    """Agent <-> agent radius [m]. Our choice between SMART's 60 m and nano's 20 m: 5 s of closing speed."""
+    agent_neighbours: int = 8
+    """Nearest agents per agent incl. itself. Our choice (SMART: 300): leader, follower and the neighbours in
+    the adjacent lanes; the pair count drives the per-step latency."""
+
+    def __post_init__(self):
+        if self.hidden % self.heads:
+            raise ValueError(f"ModelConfig.hidden {self.hidden} must be a multiple of heads {self.heads}")
+
+
+class Batch(NamedTuple):
+    """Model inputs. Agents: ``pose`` (B, A, T, 3) float, ``token`` (B, A, T) long (-1 unknown), ``valid``
+    (B, A, T) bool, ``kind`` (B, A) vocabulary type, ``agent_type`` (B, A) ``AgentType``, ``size`` (B, A, 2)
+    length, width [m]. Map: ``map_pose`` (B, M, 3), ``map_points`` (B, M, 2, 2), ``map_kind`` (B, M),
+    ``map_valid`` (B, M) bool. The map's batch may be 1 (shared by all B)."""
+
+    pose: torch.Tensor
+    token: torch.Tensor
+    valid: torch.Tensor
+    kind: torch.Tensor
+    agent_type: torch.Tensor
+    size: torch.Tensor
+    map_pose: torch.Tensor
+    map_points: torch.Tensor
+    map_kind: torch.Tensor
+    map_valid: torch.Tensor
+
+
+class Cache(NamedTuple):
+    """State of an incremental rollout: the last W steps (index 0 = latest) of the poses ``pose`` (B, A, W, 3)
+    and ``valid`` (B, A, W) and, per agent layer, the temporal keys/values ``kv`` (B, A, W, 2h); the encoded
+    map ``map_pose`` (Bm, M, 3), ``map_valid`` (Bm, M) and per agent layer its map->agent keys/values
+    ``map_kv`` (Bm, M, 2h) (Bm = 1 when shared); the agents' static attributes (B, A[, 2])."""
+
+    pose: torch.Tensor
+    valid: torch.Tensor
+    kv: tuple[torch.Tensor, ...]
+    map_pose: torch.Tensor
+    map_valid: torch.Tensor
+    map_kv: tuple[torch.Tensor, ...]
+    kind: torch.Tensor
+    agent_type: torch.Tensor
+    size: torch.Tensor
+
+    def expand(self, batch: int) -> Cache:
+        """The cache of a batch-1 prefill repeated for ``batch`` rollouts (views; the map stays batch 1)."""
+        def ex(t):
+            return t.expand(batch, *t.shape[1:])
+
+        return self._replace(pose=ex(self.pose), valid=ex(self.valid), kv=tuple(map(ex, self.kv)),
+                             kind=ex(self.kind), agent_type=ex(self.agent_type), size=ex(self.size))
+
+
+def wrap(angle: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+def relation(dst: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """Relative features (..., 5) of poses ``src`` seen from poses ``dst`` (broadcast): distance / 10 m, cosine
+    and sine of the bearing in the destination frame, cosine and sine of the heading difference. Cosines and
+    sines instead of SMART's raw angles: no jump at +-pi (a car right behind, an oncoming one), and a source at
+    the destination itself gets bearing (0, 0) whatever the signs of the zeros."""
+    dx, dy = src[..., 0] - dst[..., 0], src[..., 1] - dst[..., 1]
+    c, s = torch.cos(dst[..., 2]), torch.sin(dst[..., 2])
+    lx, ly = c * dx + s * dy, c * dy - s * dx
+    dist = torch.hypot(lx, ly)
+    inv = 1.0 / dist.clamp_min(1e-6)
+    dh = src[..., 2] - dst[..., 2]
+    return torch.stack([dist / 10.0, lx * inv, ly * inv, torch.cos(dh), torch.sin(dh)], -1)
+
+
+def nearest(dst: torch.Tensor, src: torch.Tensor, src_valid: torch.Tensor, k: int, radius: float
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Indices (B, N, k') of the k' = min(k, S) nearest valid sources ``src`` (Bs, S, 2) of each destination
+    ``dst`` (B, N, 2) and the mask (B, N, k') of those within ``radius`` [m]."""
+    dist = torch.cdist(dst, src)
+    dist = dist.masked_fill(~src_valid[:, None, :], math.inf)
+    d, idx = torch.topk(dist, min(k, src.shape[1]), dim=-1, largest=False, sorted=True)
+    return idx, d <= radius
+
+
+def gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """``src`` (Bs, S, C) rows picked by ``idx`` (B, N, k) -> (B, N, k, C); Bs = B or 1. One ``index_select``
+    on the flattened rows (much faster on a CPU than batched advanced indexing)."""
+    b, s = idx.shape[0], src.shape[1]
+    if src.shape[0] == 1:
+        flat, rows = idx.reshape(-1), src[0]
+    else:
+        flat = (idx + torch.arange(b, device=idx.device)[:, None, None] * s).reshape(-1)
+        rows = src.reshape(b * s, -1)
+    return torch.index_select(rows, 0, flat).reshape(*idx.shape, -1)
+
+
+class Fourier(nn.Module):
+    """Fourier features of continuous inputs (..., D) -> (..., D (2F + 1)): per input learnable frequencies
+    f (F,), [cos(2 pi f x), sin(2 pi f x), x] (SMART's FourierEmbedding before its MLP)."""
+
+    def __init__(self, dims: int, bands: int):
+        super().__init__()
+        self.freqs = nn.Parameter(torch.randn(dims, bands))
+        self.dim = dims * (2 * bands + 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a = 2 * math.pi * x[..., None] * self.freqs
+        return torch.cat([a.cos(), a.sin(), x[..., None]], -1).flatten(-2)
+
+
+class Relation(nn.Module):
+    """Embedding (..., R) of relation features (..., D): Fourier features, then Linear-ReLU-Linear (SMART's
+    Fourier MLP), computed once per pair and shared by every layer; R is small because each layer's attention
+    touches it once per pair and head."""
+
+    def __init__(self, dims: int, cfg: ModelConfig):
+        super().__init__()
+        self.fourier = Fourier(dims, cfg.fourier_bands)
+        self.mlp = nn.Sequential(nn.Linear(self.fourier.dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.rel_dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.fourier(x))
+
+
+class Block(nn.Module):
+    """Pre-LN multi-head attention of destinations x (..., h) over S sources each, then a feed-forward block,
+    both residual. Source keys/values k_s = W_k x_s, v_s = W_v x_s come from ``project`` (cacheable: they
+    depend on the source only); the relation features r_s (..., S, R) of the source seen from the destination
+    enter keys and values through per-head linear maps, k_s + W_kr r_s and v_s + W_vr r_s (SMART), evaluated
+    without forming them per pair:
+
+        score_s = (q . k_s + (W_kr^T q) . r_s) / sqrt(d),     y = sum_s p_s v_s + W_vr (sum_s p_s r_s),
+
+    so a pair costs O(h + heads R) instead of the O(h R) of a per-pair projection."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        h, rel_dim = cfg.hidden, cfg.rel_dim
+        self.heads, self.head_dim, self.rel_dim = cfg.heads, h // cfg.heads, rel_dim
+        self.ln_q, self.ln_src, self.ln_ff = nn.LayerNorm(h), nn.LayerNorm(h), nn.LayerNorm(h)
+        self.q = nn.Linear(h, h + cfg.heads * rel_dim)  # [q, W_kr^T q] in one product
+        self.kv = nn.Linear(h, 2 * h)
+        self.rel_v = nn.Linear(cfg.heads * rel_dim, h, bias=False)
+        self.out = nn.Linear(h, h)
+        self.ff = nn.Sequential(nn.Linear(h, 4 * h), nn.ReLU(), nn.Linear(4 * h, h))
+        self.drop = nn.Dropout(cfg.dropout)
+
+    def project(self, src: torch.Tensor) -> torch.Tensor:
+        """Keys and values (..., 2h) of source features (..., h)."""
+        return self.kv(self.ln_src(src))
+
+    def forward(self, x: torch.Tensor, kv: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """x (..., h); kv (..., S, 2h) from ``project``; rel (..., S, R); mask (..., S). Softmax over the
+        unmasked sources; a destination without any source gets a zero attention output."""
+        shape, hd, d, r_dim = x.shape, self.heads, self.head_dim, self.rel_dim
+        h = hd * d
+        q = self.q(self.ln_q(x)).reshape(-1, 1, h + hd * r_dim)
+        n = q.shape[0]
+        kv = kv.reshape(n, -1, 2, hd, d)
+        r = rel.reshape(n, kv.shape[1], 1, r_dim)
+        score = ((q[..., :h].reshape(n, 1, hd, d) * kv[:, :, 0]).sum(-1)
+                 + (q[..., h:].reshape(n, 1, hd, r_dim) * r).sum(-1))  # (n, S, heads)
+        m = mask.reshape(n, -1, 1)
+        att = (torch.softmax((score / math.sqrt(d)).masked_fill(~m, NEG), dim=1) * m)[..., None]
+        y = (att * kv[:, :, 1]).sum(1).reshape(n, h) + self.rel_v((att * r).sum(1).reshape(n, hd * r_dim))
+        x = x + self.drop(self.out(y.reshape(shape)))
+        return x + self.drop(self.ff(self.ln_ff(x)))
+
+
+class AgentLayer(nn.Module):
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.temporal, self.map, self.social = Block(cfg), Block(cfg), Block(cfg)
+
+
+class SmartModel(nn.Module):
+    """Next-token model over a fixed motion vocabulary ``vocab`` (3, N, shift+1, 3) with ``sizes`` (3,)."""
+
+    def __init__(self, cfg: ModelConfig, tokenizer: TokenizerConfig, vocab: torch.Tensor, sizes: torch.Tensor):
+        super().__init__()
+        self.cfg = cfg
+        h, n = cfg.hidden, vocab.shape[1]
+        final = vocab[:, :, -1].double()  # (3, N, 3) final token poses in the start frame
+        corners = torch.stack([torch.as_tensor(box_corners(final[k].numpy(), tokenizer.box_length[k],
+                                                           tokenizer.box_width[k])) for k in range(len(sizes))])
+        motion = torch.stack([final[..., :2].norm(dim=-1),
+                              wrap(torch.atan2(final[..., 1], final[..., 0]) - final[..., 2])], -1)
+        self.register_buffer("token_corners", corners.reshape(len(sizes), n, 8).float())
+        self.register_buffer("token_motion", motion.float())
+        self.register_buffer("vocab_mask", torch.arange(n)[None, :] < sizes[:, None])
+        self.token_mlp = nn.Sequential(nn.Linear(8, h), nn.ReLU(), nn.Linear(h, h))
+        self.motion_emb = nn.Sequential(Fourier(2, cfg.fourier_bands), nn.Linear(2 * (2 * cfg.fourier_bands + 1), h),
+                                        nn.ReLU(), nn.Linear(h, h))
+        self.unknown_token = nn.Parameter(torch.zeros(h))
+        self.type_emb = nn.Embedding(4, h)
+        self.size_emb = nn.Linear(2, h)
+        self.segment_mlp = nn.Sequential(nn.Linear(4, h), nn.ReLU(), nn.Linear(h, h))
+        self.segment_kind = nn.Embedding(3, h)
+        self.rel_map, self.rel_temporal = Relation(5, cfg), Relation(6, cfg)
+        self.rel_map_agent, self.rel_social = Relation(5, cfg), Relation(5, cfg)
+        self.map_blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.map_layers))
+        self.layers = nn.ModuleList(AgentLayer(cfg) for _ in range(cfg.agent_layers))
+        self.head = nn.Sequential(nn.Linear(h, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, n))
+
+    @property
+    def num_tokens(self) -> int:
+        return self.vocab_mask.shape[1]
+
+    # ---------------------------------------------------------------- embeddings
+    def token_table(self) -> torch.Tensor:
+        """Embeddings (3, N+1, h) of every token of every type; row N is the unknown token."""
+        emb = self.token_mlp(self.token_corners) + self.motion_emb(self.token_motion)
+        return torch.cat([emb, self.unknown_token.expand(len(VOCAB_TYPES), 1, -1)], 1)
+
+    def agent_input(self, table: torch.Tensor, token: torch.Tensor, kind: torch.Tensor, agent_type: torch.Tensor,
+                    size: torch.Tensor) -> torch.Tensor:
+        """Input features (B, A, [T,] h) of tokens (B, A, [T]) (-1: unknown)."""
+        extra = token.dim() - kind.dim()
+        kind, agent_type, size = (t.reshape(*t.shape[:2], *([1] * extra), *t.shape[2:])
+                                  for t in (kind, agent_type, size))
+        token = torch.where(token < 0, self.num_tokens, token)
+        return table[kind.expand_as(token), token] + self.type_emb(agent_type) + self.size_emb(size)
+
+    def encode_map(self, pose: torch.Tensor, points: torch.Tensor, kind: torch.Tensor, valid: torch.Tensor
+                   ) -> tuple[torch.Tensor, ...]:
+        """Map features after the map blocks, projected to each agent layer's map->agent keys/values
+        (Bm, M, 2h)."""
+        cfg = self.cfg
+        x = self.segment_mlp(points.flatten(-2)) + self.segment_kind(kind)
+        idx, mask = nearest(pose[..., :2], pose[..., :2], valid, cfg.map_neighbours, cfg.map_radius)
+        rel = self.rel_map(relation(pose[:, :, None], gather(pose, idx)))
+        mask = mask & valid[..., None]
+        for block in self.map_blocks:
+            x = block(x, gather(block.project(x), idx), rel, mask)
+        return tuple(layer.map.project(x) for layer in self.layers)
+
+    def _relations(self, pose: torch.Tensor, valid: torch.Tensor, window_pose: torch.Tensor,
+                   window_valid: torch.Tensor, map_pose: torch.Tensor, map_valid: torch.Tensor):
+        """Neighbours, masks and relation features of agent steps ``pose`` (B, A, Tq, 3) (Tq query steps):
+        temporal over ``window_pose`` (B, A, Tq, W, 3) (w steps back), map->agent over the segments, and
+        agent<->agent among the agents of the same step."""
+        cfg = self.cfg
+        b, a, tq = valid.shape
+        back = torch.arange(window_pose.shape[-2], device=pose.device, dtype=pose.dtype)
+        rel = relation(pose[..., None, :], window_pose)
+        t_rel = self.rel_temporal(torch.cat([rel, back.expand(rel.shape[:-1])[..., None]], -1))
+        t_mask = window_valid & valid[..., None]
+        flat, flat_valid = pose.reshape(b, a * tq, 3), valid.reshape(b, a * tq)
+        m_idx, m_mask = nearest(flat[..., :2], map_pose[..., :2], map_valid, cfg.map_agent_neighbours,
+                                cfg.map_agent_radius)
+        m_rel = self.rel_map_agent(relation(flat[:, :, None], gather(map_pose, m_idx)))
+        m_mask = m_mask & flat_valid[..., None]
+        # Agent <-> agent per step: time folded into the batch, (B Tq, A, ...).
+        per_step = pose.transpose(1, 2).reshape(b * tq, a, 3)
+        step_valid = valid.transpose(1, 2).reshape(b * tq, a)
+        a_idx, a_mask = nearest(per_step[..., :2], per_step[..., :2], step_valid, cfg.agent_neighbours,
+                                cfg.agent_radius)
+        a_rel = self.rel_social(relation(per_step[:, :, None], gather(per_step, a_idx)))
+        a_mask = a_mask & step_valid[..., None]
+        return (t_rel, t_mask), (m_idx, m_rel, m_mask), (a_idx, a_rel, a_mask)
+
+    def _layers(self, x: torch.Tensor, temporal_kv, relations, map_kv) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The agent layers on features x (B, A, Tq, h). ``temporal_kv(l, kv)`` turns layer l's projected
+        keys/values of the query steps (B, A, Tq, 2h) into their windows (B, A, Tq, W, 2h); returns the
+        features and every layer's projected keys/values."""
+        (t_rel, t_mask), (m_idx, m_rel, m_mask), (a_idx, a_rel, a_mask) = relations
+        b, a, tq, h = x.shape
+        projected = []
+        for index, (layer, mkv) in enumerate(zip(self.layers, map_kv, strict=True)):
+            kv = layer.temporal.project(x)
+            projected.append(kv)
+            x = layer.temporal(x, temporal_kv(index, kv), t_rel, t_mask)
+            x = layer.map(x.reshape(b, a * tq, h), gather(mkv, m_idx), m_rel, m_mask)
+            x = x.reshape(b, a, tq, h).transpose(1, 2).reshape(b * tq, a, h)
+            x = layer.social(x, gather(layer.social.project(x), a_idx), a_rel, a_mask)
+            x = x.reshape(b, tq, a, h).transpose(1, 2)
+        return x, projected
+
+    # ---------------------------------------------------------------- full sequence
+    def forward(self, batch: Batch, return_cache: bool = False):
+        """Features (B, A, T, h) of every agent step (and, with ``return_cache``, the ``Cache`` after step T-1
+        for an incremental continuation)."""
+        w, t = self.cfg.time_span, batch.token.shape[2]
+
+        def window(z: torch.Tensor) -> torch.Tensor:  # (B, A, T, ...) -> (B, A, T, W, ...), w steps back
+            pad = torch.cat([torch.zeros_like(z[:, :, :1]).expand(-1, -1, w - 1, *z.shape[3:]), z], 2)
+            return torch.stack([pad[:, :, w - 1 - k: w - 1 - k + t] for k in range(w)], 3)
+
+        map_kv = self.encode_map(batch.map_pose, batch.map_points, batch.map_kind, batch.map_valid)
+        x = self.agent_input(self.token_table(), batch.token, batch.kind, batch.agent_type, batch.size)
+        relations = self._relations(batch.pose, batch.valid, window(batch.pose), window(batch.valid),
+                                    batch.map_pose, batch.map_valid)
+        x, projected = self._layers(x, lambda _, kv: window(kv), relations, map_kv)
+        if not return_cache:
+            return x
+        last = tuple(window(kv)[:, :, -1] for kv in projected)
+        return x, Cache(window(batch.pose)[:, :, -1], window(batch.valid)[:, :, -1], last, batch.map_pose,
+                        batch.map_valid, map_kv, batch.kind, batch.agent_type, batch.size)
+
+    # ---------------------------------------------------------------- one incremental step
+    def step(self, cache: Cache, pose: torch.Tensor, token: torch.Tensor, valid: torch.Tensor,
+             table: torch.Tensor | None = None) -> tuple[torch.Tensor, Cache]:
+        """Features (B, A, h) of a new token step (poses (B, A, 3), tokens (B, A), valid (B, A)) attending to
+        the cached previous steps, and the updated cache. ``table``: a precomputed ``token_table()``."""
+        w = self.cfg.time_span
+        table = self.token_table() if table is None else table
+        x = self.agent_input(table, token, cache.kind, cache.agent_type, cache.size)[:, :, None]
+        win_pose = torch.cat([pose[:, :, None], cache.pose[:, :, : w - 1]], 2)
+        win_valid = torch.cat([valid[:, :, None], cache.valid[:, :, : w - 1]], 2)
+        relations = self._relations(pose[:, :, None], valid[:, :, None], win_pose[:, :, None],
+                                    win_valid[:, :, None], cache.map_pose, cache.map_valid)
+        windows = []
+
+        def temporal_kv(index: int, kv: torch.Tensor) -> torch.Tensor:
+            windows.append(torch.cat([kv, cache.kv[index][:, :, : w - 1]], 2))
+            return windows[-1][:, :, None]
+
+        x, _ = self._layers(x, temporal_kv, relations, cache.map_kv)
+        return x[:, :, 0], cache._replace(pose=win_pose, valid=win_valid, kv=tuple(windows))
+
+    # ---------------------------------------------------------------- outputs
+    def logits(self, features: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
+        """Next-token logits (..., N) of features (..., h) of agents of vocabulary type ``kind`` (...)."""
+        return self.head(features).masked_fill(~self.vocab_mask[kind], NEG)
+
+
+def next_token_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, smoothing: float = 0.1
+                    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Cross-entropy with label smoothing over each agent's own vocabulary: logits (n, N), target (n,),
+    vocabulary mask (n, N):  L = (1 - eps) (-log p_target) + eps mean_{valid j} (-log p_j)  (eps = 0.1, SMART).
+    Also returns top-1 / top-5 accuracy (sums, for averaging by the caller) and the count."""
+    logp = torch.log_softmax(logits, -1)
+    nll = -logp.gather(-1, target[:, None])[:, 0]
+    uniform = -torch.where(mask, logp, torch.zeros_like(logp)).sum(-1) / mask.sum(-1)
+    loss = ((1 - smoothing) * nll + smoothing * uniform).mean()
+    top5 = logits.topk(min(5, logits.shape[-1]), -1).indices
+    hits = top5 == target[:, None]
+    return loss, {"top1": hits[:, 0].float().sum().detach(), "top5": hits.any(-1).float().sum().detach(),
+                  "count": torch.tensor(float(len(target)))}

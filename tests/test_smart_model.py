@@ -1,0 +1,108 @@
+"""SMART-style model: shapes, causality, rigid-motion invariance, incremental = full forward, loss."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from smart_fixtures import TINY_MODEL, synthetic_vocabulary, tiny_model
+
+from interact.prediction.smart.model import Batch, next_token_loss
+
+
+@pytest.fixture(scope="module")
+def model():
+    return tiny_model(synthetic_vocabulary(0)).double()
+
+
+def _batch(b=2, a=6, t=7, m=30, seed=1) -> Batch:
+    g = torch.Generator().manual_seed(seed)
+    d = torch.float64
+    pose = torch.rand(b, a, t, 3, generator=g, dtype=d) * torch.tensor([40.0, 10.0, 1.0], dtype=d)
+    token = torch.randint(0, 32, (b, a, t), generator=g)
+    token[:, :, 0] = -1
+    valid = torch.rand(b, a, t, generator=g) > 0.1
+    kind = torch.randint(0, 3, (b, a), generator=g)
+    return Batch(pose, token, valid, kind, kind, 1 + torch.rand(b, a, 2, generator=g, dtype=d),
+                 torch.rand(b, m, 3, generator=g, dtype=d) * torch.tensor([40.0, 10.0, 3.0], dtype=d),
+                 torch.rand(b, m, 2, 2, generator=g, dtype=d), torch.randint(0, 3, (b, m), generator=g),
+                 torch.rand(b, m, generator=g) > 0.1)
+
+
+def _moved(batch: Batch, angle: float, shift: tuple[float, float]) -> Batch:
+    c, s = math.cos(angle), math.sin(angle)
+    rot = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+
+    def tf(p):
+        q = p.clone()
+        q[..., :2] = p[..., :2] @ rot.T + torch.tensor(shift, dtype=torch.float64)
+        q[..., 2] = p[..., 2] + angle
+        return q
+
+    return batch._replace(pose=tf(batch.pose), map_pose=tf(batch.map_pose))
+
+
+@torch.no_grad()
+def test_output_shapes_and_vocabulary_mask(model):
+    batch = _batch()
+    feats = model(batch)
+    assert feats.shape == (2, 6, 7, TINY_MODEL.hidden)
+    logits = model.logits(feats, batch.kind[:, :, None].expand(-1, -1, 7))
+    assert logits.shape == (2, 6, 7, model.num_tokens)
+    sizes = model.vocab_mask.sum(-1)
+    ped = batch.kind == 1
+    assert (logits[ped][..., sizes[1]:] < -1e8).all()  # tokens past the pedestrian vocabulary are masked
+
+
+@torch.no_grad()
+def test_causality_future_tokens_cannot_change_earlier_features(model):
+    batch = _batch()
+    token, pose = batch.token.clone(), batch.pose.clone()
+    token[:, :, 4:] = (token[:, :, 4:] + 7) % 32
+    pose[:, :, 4:] += 2.5
+    changed = model(batch._replace(token=token, pose=pose))
+    base = model(batch)
+    torch.testing.assert_close(changed[:, :, :4], base[:, :, :4], rtol=0, atol=0)
+    assert (changed[:, :, 4:] - base[:, :, 4:]).abs().max() > 1e-3
+
+
+@torch.no_grad()
+def test_logits_invariant_to_global_rotation_and_translation(model):
+    batch = _batch()
+    base = model(batch)
+    for angle, shift in ((0.7, (100.0, -50.0)), (-2.9, (-3000.0, 1200.0))):
+        moved = model(_moved(batch, angle, shift))
+        torch.testing.assert_close(moved[batch.valid], base[batch.valid], rtol=0, atol=1e-9)
+
+
+@torch.no_grad()
+def test_incremental_steps_equal_the_full_forward(model):
+    batch = _batch(t=8)
+    full = model(batch)
+    head = Batch(*(x[:, :, :3] for x in batch[:3]), *batch[3:])
+    feats, cache = model(head, return_cache=True)
+    torch.testing.assert_close(feats, full[:, :, :3], rtol=0, atol=1e-12)
+    for t in range(3, 8):
+        feats, cache = model.step(cache, batch.pose[:, :, t], batch.token[:, :, t], batch.valid[:, :, t])
+        valid = batch.valid[:, :, t]
+        torch.testing.assert_close(feats[valid], full[:, :, t][valid], rtol=0, atol=1e-12)
+
+
+def test_loss_is_smoothed_cross_entropy_and_backpropagates():
+    model = tiny_model(synthetic_vocabulary(0))
+    model.train()
+    batch = Batch(*(x.float() if x.is_floating_point() else x for x in _batch()))
+    feats = model(batch)
+    target = batch.token.roll(-1, dims=2)
+    sel = batch.valid & (target >= 0)
+    kind = batch.kind[:, :, None].expand_as(target)[sel]
+    logits = model.logits(feats[sel], kind)
+    loss, stats = next_token_loss(logits, target[sel], model.vocab_mask[kind], 0.1)
+    assert math.isfinite(loss.item()) and loss.item() > 0
+    loss.backward()
+    assert all(p.grad is not None for p in model.parameters())
+    assert 0 <= float(stats["top1"]) <= float(stats["top5"]) <= float(stats["count"])
+    # Without smoothing the loss is the plain cross-entropy over the agent's own vocabulary.
+    plain, _ = next_token_loss(logits, target[sel], model.vocab_mask[kind], 0.0)
+    torch.testing.assert_close(plain, torch.nn.functional.cross_entropy(logits, target[sel]))
