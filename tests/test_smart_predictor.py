@@ -247,3 +247,18 @@ def test_train_is_deterministic_and_writes_a_loadable_checkpoint(tmp_path):
     assert (tmp_path / "a.pt").stat().st_size < 20e6
     assert not Path(f"{tmp_path / 'a.pt'}.resume.pt").exists()
     SmartPredictor(tmp_path / "a.pt")  # loads through the predictor
+
+
+def test_edge_cases_no_agents_no_map_odd_horizon(checkpoint, scene):
+    import dataclasses
+
+    from interact.scenes.synthetic import make_scene
+
+    pred_ = SmartPredictor(checkpoint)
+    rng = np.random.default_rng(0)
+    empty = make_scene()
+    assert pred_.predict(empty, _anchors(empty), HORIZON, rng).xy.shape == (3, 0, HORIZON + 1, 2)
+    far = dataclasses.replace(scene, ego=dataclasses.replace(scene.ego, x=scene.ego.x + 5000.0))  # no map in range
+    assert np.isfinite(pred_.predict(far, _anchors(far), HORIZON, rng).xy).all()
+    for horizon in (1, 42):
+        assert pred_.predict(scene, _anchors(scene), horizon, rng).xy.shape[2] == horizon + 1

@@ -79,6 +79,10 @@ SUMO_OPTIONS = (
     "--no-warnings", "true",
     "--collision.action", "none",
     "--time-to-teleport", "-1",
+    # SUMO's default lane change moves a car a whole lane sideways within one step (3.5 m in 0.1 s): every
+    # agent's history and the training data would hold teleports. With a duration the lateral move is spread
+    # over 3 s (at most ~0.12 m per step, measured on the lane-change and merge suites).
+    "--lanechange.duration", "3",
 )
 
 

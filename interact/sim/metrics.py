@@ -15,7 +15,8 @@ drivable area come from the map rasters (``RoadMap.lanes_at`` / ``signed_distanc
 
 Where this differs from nuplan-devkit it is for want of its map API: "lanes" are the ``RoadMap`` lanes (junction
 connectors included, nuPlan's lane connectors); the expert route is the log's route lane chain (interPlan replaces
-the expert trajectory by the route centreline, §4.4); an intersection is a ``LaneKind.CONNECTOR`` lane.
+the expert trajectory by the route centreline, §4.4); an intersection is a ``LaneKind.CONNECTOR`` lane. The lane the
+ego drives in at each step is tracked along the run as nuPlan's ``get_route`` does (``driven_lanes``).
 """
 
 from __future__ import annotations
@@ -29,7 +30,13 @@ import numpy as np
 from scipy.signal import savgol_filter
 
 from interact.core.dynamics import StateIndex, center_xy
-from interact.core.geometry import box_corners, box_overlap_depth, project_to_polyline, segment_intersects_box
+from interact.core.geometry import (
+    box_corners,
+    box_overlap_depth,
+    project_to_polyline,
+    segment_intersects_box,
+    wrap_angle,
+)
 from interact.core.roadmap import LaneKind
 from interact.core.types import AgentType
 from interact.sim.log import RunLog
@@ -159,6 +166,61 @@ def _in_common_or_connected_lanes(log: RunLog, corners: np.ndarray) -> np.ndarra
     return (hit.all(axis=-1) & (candidates < num_lanes)).any(axis=-1)
 
 
+def driven_lanes(log: RunLog) -> np.ndarray:
+    """The lane index (N+1,) the ego centre drives in at each step, -1 where no lane holds it: nuPlan's
+    ``route_extractor.get_route`` + ``remove_extra_lane_connectors`` (the ``ego_driven_route`` of
+    driving_direction_compliance, §3.4), which follows the ego's lane by continuity instead of taking whichever of
+    the overlapping lanes a point lookup reports first (in a junction those include connectors of other turns
+    running other ways).
+
+    Forward, with H_t the lanes holding the centre at step t and C_t the candidate set:
+    C_t = C_{t-1} ∩ H_t, else succ(C_{t-1}) ∩ H_t (the ego entered a successor), else a fresh search: the
+    driving lanes in H_t, else its connectors (nuPlan queries the lane layer before the lane connectors).
+    Backward, so that a set of overlapping connectors resolves to the one the ego ends up taking: a set with more
+    than one lane becomes C_{t+1} where that is a proper subset, else its members leading into C_{t+1}.
+    Per step the previous step's lane is kept while it is a candidate; otherwise the candidate whose centreline
+    heading at the projection of the centre is closest to the ego heading, then the one nearest to its centreline
+    (nuPlan takes the map's first object, which has no meaningful order; this choice never picks a lane running
+    against the ego when one running with it holds the pose). Without a predecessor's memory or where only
+    lanes of the other direction hold the centre, those are chosen: genuine wrong-way driving still counts.
+    """
+    road = log.map
+    centre = center_xy(log.ego, log.vehicle)
+    lanes = list(road.lanes.values())
+    successors = [{road.lane_index[s] for s in lane.successors if s in road.lane_index} for lane in lanes]
+    here = [{int(i) for i in row if i >= 0} for row in road.lanes_at(centre)]
+
+    candidates: list[set[int]] = []
+    previous: set[int] = set()
+    for holding in here:
+        current = previous & holding
+        if not current:
+            current = {j for i in previous for j in successors[i]} & holding
+        if not current:
+            current = {i for i in holding if lanes[i].kind != LaneKind.CONNECTOR} or holding
+        candidates.append(current)
+        previous = current
+    for t in range(len(candidates) - 2, -1, -1):
+        current, following = candidates[t], candidates[t + 1]
+        if len(current) > 1 and following:
+            leading = {i for i in current if successors[i] & following}
+            candidates[t] = following if following < current else leading or current
+
+    def mismatch(index: int, t: int) -> tuple[float, float]:
+        lane = lanes[index]
+        s, lateral = project_to_polyline(centre[t][None], lane.centerline, lane.arclength)
+        lane_heading = np.interp(np.clip(s[0], 0.0, lane.length), lane.arclength, np.unwrap(lane.heading))
+        return abs(float(wrap_angle(log.ego[t, StateIndex.HEADING] - lane_heading))), abs(float(lateral[0]))
+
+    chosen = np.full(len(here), -1, dtype=np.int64)
+    for t, current in enumerate(candidates):
+        if t and chosen[t - 1] in current:
+            chosen[t] = chosen[t - 1]
+        elif current:
+            chosen[t] = min(sorted(current), key=lambda i: mismatch(i, t))
+    return chosen
+
+
 # ---------------------------------------------------------------------------------------------- collisions
 @dataclass(frozen=True)
 class _Collisions:
@@ -255,13 +317,13 @@ def drivable_area_compliance(log: RunLog) -> MetricResult:
 def driving_direction_compliance(log: RunLog) -> MetricResult:
     """nuPlan ``driving_direction_compliance`` (§3.4).
 
-    Per step, the progress [m] of the ego centre along the centreline of the lane holding it (arc length of the
-    closest centreline point, minus the previous step's on the same lane; 0 on the step it enters a lane and off
-    lanes); summed over sliding windows of the last 1 s (n = 10 steps: steps t - n .. t); D = |min window sum|.
-    D < 2 m -> 1, D < 6 m -> 0.5, else 0. Details: D [m].
+    Per step, the progress [m] of the ego centre along the centreline of the lane it drives in (``driven_lanes``;
+    arc length of the closest centreline point, minus the previous step's on the same lane; 0 on the step it enters
+    a lane and off lanes); summed over sliding windows of the last 1 s (n = 10 steps: steps t - n .. t);
+    D = |min window sum|. D < 2 m -> 1, D < 6 m -> 0.5, else 0. Details: D [m].
     """
     centre, _, _ = _ego_boxes(log)
-    lane = log.map.lanes_at(centre)[:, 0].astype(np.int64)  # nuPlan takes the first lane object holding the pose
+    lane = driven_lanes(log)
     s = np.full(len(centre), np.nan)
     lanes = list(log.map.lanes.values())
     for index in np.unique(lane[lane >= 0]):
@@ -425,12 +487,13 @@ def ego_is_comfortable(log: RunLog) -> MetricResult:
 
 
 # ---------------------------------------------------------------------------------------------- interPlan
-def _ego_lane(log: RunLog, step: int) -> str:
-    """The lane of the ego centre at ``step``: among the lanes holding it (any lane if none) the best by
-    distance and heading (``RoadMap.nearest_lane``)."""
+def _ego_lane(log: RunLog, driven: np.ndarray, step: int) -> str:
+    """The lane of the ego centre at ``step``: the lane it drives in (``driven`` = ``driven_lanes(log)``), else,
+    off lanes, the nearest lane by distance and heading (``RoadMap.nearest_lane``)."""
+    if driven[step] >= 0:
+        return log.map.lane_ids[driven[step]]
     centre = center_xy(log.ego[step], log.vehicle)
-    here = [log.map.lane_ids[i] for i in log.map.lanes_at(centre) if i >= 0]
-    return log.map.nearest_lane(centre, float(log.ego[step, StateIndex.HEADING]), here or None)[0]
+    return log.map.nearest_lane(centre, float(log.ego[step, StateIndex.HEADING]))[0]
 
 
 def _lane_changes(log: RunLog, start: str) -> int | None:
@@ -463,8 +526,9 @@ def lane_changes_to_goal(log: RunLog) -> MetricResult:
     (route) lanes at the first and the last step. n0 = 0: 1 if n1 = 0 else 0.5; n0 > 0: max(0, 1 - n1 / n0);
     0.2607 (interPlan's fallback) if n0 is undefined. An unreachable goal at the end counts as n1 = n0. Details:
     both counts."""
-    n0 = _lane_changes(log, _ego_lane(log, 0))
-    n1 = _lane_changes(log, _ego_lane(log, log.num_steps - 1))
+    driven = driven_lanes(log)
+    n0 = _lane_changes(log, _ego_lane(log, driven, 0))
+    n1 = _lane_changes(log, _ego_lane(log, driven, log.num_steps - 1))
     details = {"initial_lane_changes": n0, "final_lane_changes": n1}
     if n0 is None:
         return MetricResult(LANE_CHANGE_FALLBACK, details)

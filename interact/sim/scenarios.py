@@ -79,9 +79,9 @@ from interact.sim.network import (
 from interact.sim.objects import CONE_SIZE, Jaywalker, StaticObject
 from interact.sim.sumo_map import road_map_from_net
 
-SUITE_VERSION = 2
+SUITE_VERSION = 3
 """Version of the suites and the spawning rule (2: the six special / nominal types, traffic in several groups,
-runs end at the goal)."""
+runs end at the goal; 3: SUMO lane changes last 3 s instead of one step, ``engine.SUMO_OPTIONS``)."""
 
 DENSITY_MAX_GAP = {"l": 100, "m": 50, "h": 33}
 """interPlan's upper bound D [m] of the bumper gaps ``randrange(10, D)`` per density (REFERENCE §4.4)."""

@@ -50,7 +50,8 @@ class WindowConfig:
 
 @dataclass(frozen=True, eq=False)
 class Window:
-    """One training sample (numpy, padded later): agents (A, L) / (A, L, 3) and map segment indices."""
+    """One training sample (numpy, padded later): agents (A, L) / (A, L, 3) shifted by ``origin`` (3,) (the ego's
+    current position), the indices of its map segments in map ``map_id``."""
 
     pose: np.ndarray
     token: np.ndarray

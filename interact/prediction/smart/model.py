@@ -47,8 +47,10 @@ NEG = -1e9
 @dataclass(frozen=True)
 class ModelConfig:
     """Model sizes. SMART-tiny (7 M) has hidden 128, 6 agent / 3 map layers; CAT-K's SMART-nano (1.2 M)
-    hidden 64, 4 heads, 4 agent / 2 map layers. Our defaults follow nano: the 5 ms per token step budget for
-    5 anchors x 41 agents on a 2-core CPU is dominated by the number of torch ops, not by FLOPs."""
+    hidden 64, 4 heads, 4 agent / 2 map layers. Our defaults are nano with 2 agent layers and few neighbours
+    (0.58 M parameters with a 1024-token vehicle vocabulary), sized by measurement: on this 2-core CPU a token
+    step for 5 anchors x 41 agents costs ~1 ms per attention block (small ops over ~200 rows; the hidden width
+    barely matters) plus ~2 ms of relation embeddings: 3 layers measured 12-13 ms per step, 2 layers 8 ms."""
 
     hidden: int = 64
     """Feature width h (SMART-nano 64)."""
@@ -56,9 +58,9 @@ class ModelConfig:
     """Attention heads (SMART-nano 4)."""
     map_layers: int = 2
     """Map self-attention blocks (SMART-nano 2)."""
-    agent_layers: int = 3
-    """Agent layers, each temporal + map->agent + agent<->agent attention. Our choice: 3 (SMART-nano 4), for
-    the per-step latency budget."""
+    agent_layers: int = 2
+    """Agent layers, each temporal + map->agent + agent<->agent attention. Our choice: 2 (SMART-nano 4), for
+    the per-step latency budget (each layer costs ~3 ms per step for 5 anchors x 41 agents on this CPU)."""
     fourier_bands: int = 8
     """Learnable frequencies per relative feature. Our choice: 8 instead of SMART's 64; the relations are
     three or four smooth scalars and the embedding is the largest per-pair cost."""
@@ -75,14 +77,14 @@ class ModelConfig:
     """Nearest segments per segment. Our choice (SMART caps at 100): dense padded attention on a CPU."""
     map_agent_radius: float = 30.0
     """Map -> agent radius [m] (SMART pl2a 30 m)."""
-    map_agent_neighbours: int = 12
-    """Nearest segments per agent. Our choice: the own lane and its neighbours ~10 m ahead and behind; more
-    cost latency in every layer and step."""
+    map_agent_neighbours: int = 8
+    """Nearest segments per agent. Our choice: the own lane and its neighbours around the agent; more cost
+    latency in every layer and step."""
     agent_radius: float = 50.0
     """Agent <-> agent radius [m]. Our choice between SMART's 60 m and nano's 20 m: 5 s of closing speed."""
-    agent_neighbours: int = 8
-    """Nearest agents per agent incl. itself. Our choice (SMART: 300): leader, follower and the neighbours in
-    the adjacent lanes; the pair count drives the per-step latency."""
+    agent_neighbours: int = 6
+    """Nearest agents per agent incl. itself. Our choice (SMART: 300): leader, follower and the closest
+    neighbours in the adjacent lanes; the pair count drives the per-step latency."""
 
     def __post_init__(self):
         if self.hidden % self.heads:
@@ -169,7 +171,7 @@ def gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     else:
         flat = (idx + torch.arange(b, device=idx.device)[:, None, None] * s).reshape(-1)
         rows = src.reshape(b * s, -1)
-    return torch.index_select(rows, 0, flat).reshape(*idx.shape, -1)
+    return torch.index_select(rows, 0, flat).reshape(*idx.shape, src.shape[-1])
 
 
 class Fourier(nn.Module):

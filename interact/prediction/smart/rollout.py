@@ -67,6 +67,9 @@ def build_context(log: TrafficLog, vocab: MotionVocabulary, segments: MapSegment
     segs = segments.select(near[np.argsort(seg_dist[near], kind="stable")][: cfg.max_segments])
     kinds = vocab_type(log.types[cand])
     f32 = torch.float32
+    map_valid = np.ones(max(segs.num, 1), bool)
+    if segs.num == 0:  # no map in range: one invalid placeholder segment, as training batches pad
+        segs, map_valid = MapSegments(np.zeros((1, 3)), np.zeros((1, 2, 2)), np.zeros(1, np.int64)), ~map_valid
 
     def t(a, dtype=None):
         return torch.as_tensor(np.asarray(a), dtype=dtype)[None]
@@ -74,8 +77,7 @@ def build_context(log: TrafficLog, vocab: MotionVocabulary, segments: MapSegment
     batch = Batch(t(pose, f32), t(seq.token[:, cand].T, torch.int64), t(seq.valid[:, cand].T, torch.bool),
                   t(kinds, torch.int64), t(log.types[cand], torch.int64),
                   t(np.stack([log.length[cand], log.width[cand]], -1), f32),
-                  t(segs.pose - origin, f32), t(segs.points, f32), t(segs.kind, torch.int64),
-                  torch.ones(1, segs.num, dtype=torch.bool))
+                  t(segs.pose - origin, f32), t(segs.points, f32), t(segs.kind, torch.int64), t(map_valid, torch.bool))
     ego = int(np.flatnonzero(cand == log.ego)[0]) if log.ego in cand else -1
     return RolloutContext(batch, origin, cand, ego, kinds, log.types[cand] == AgentType.STATIC)
 

@@ -8,9 +8,11 @@ segment and a token being the mean corner distance
 
     d(s, k) = 1/4 sum_c || R(theta_s) c + p_s - (R(theta_k) c + p_k) ||,   c in the nominal box's 4 corners.
 
-Tokenising a trajectory is drift-corrected (§1.3): token i is the argmin of d from the *reconstructed* pose
-of step i-1 (the pose the chosen tokens lead to, not the logged one) to the logged pose of step i, so errors
-never accumulate; an invalid step resets the reconstruction to the logged pose. Decoding (§1.4) composes a
+Tokenising a trajectory is drift-corrected (§1.3): token i is the one whose box lands closest to the logged
+box of step i when started from the *reconstructed* pose of step i-1 (the pose the chosen tokens lead to, not
+the logged one), so errors never accumulate; an invalid step resets the reconstruction to the logged pose.
+Matching uses the mean *squared* corner distance (closed form, ``MotionVocabulary.match``), clustering the mean
+corner distance d above (the k-disk radius is a distance). Decoding (§1.4) composes a
 token's poses with the current pose: ``world = R(theta) local_xy + p``, ``theta_world = theta + theta_local``.
 
 Map segments. Polylines are resampled every 0.5 m and cut into 5 m pieces of three points (0, 2.5, 5 m,
@@ -51,8 +53,8 @@ class TokenizerConfig:
     scenarios fill 1024 clusters; pedestrians (slow, few in the data) and cyclists need far fewer."""
     tolerance: tuple[float, float, float] = (0.1, 0.05, 0.05)
     """k-disk radius: mean corner distance [m] (CAT-K: 0.05 for every type). Our choice 0.1 m for vehicles:
-    on the SUMO logs 1024 disks of 0.05 m leave the fast / turning tail uncovered (max tokenisation error
-    2.8 m), 0.1 m covers every segment with ~950 tokens (mean error 5 cm, max 1.2 m)."""
+    on the SUMO logs 1024 disks of 0.05 m leave the fast / turning tail uncovered, 0.1 m covers every segment
+    with ~980 tokens (300 logs: tokenisation error mean 5 cm, p99 13 cm, worst step 1.9 m)."""
     box_length: tuple[float, float, float] = (4.8, 1.0, 2.0)
     """Nominal box length per type [m] for the corner distance (SMART: veh 4.8, ped 1.0, cyc 2.0)."""
     box_width: tuple[float, float, float] = (2.0, 1.0, 1.0)
@@ -133,17 +135,22 @@ class MotionVocabulary:
         return out, np.array(self.sizes)
 
     def match(self, kinds: np.ndarray, pose: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The token of each agent that moves its box from ``pose`` (A, 3) closest to ``target`` (A, 3) (mean
-        corner distance); ``kinds`` (A,) vocabulary indices. Returns token ids (A,) and the reached poses (A, 3)."""
+        """The token of each agent that moves its box from ``pose`` (A, 3) closest to ``target`` (A, 3); ``kinds``
+        (A,) vocabulary indices. Returns token ids (A,) and the reached poses (A, 3). Closeness is the mean
+        squared corner distance of the nominal boxes, in closed form (the corners are centred, so cross terms
+        vanish): ``|dp|^2 + (1 - cos dtheta) (l^2 + w^2) / 2`` -- no corner arrays, fast enough to tokenise
+        thousands of logs and to condition every rollout step."""
         cfg = self.config
         ids = np.zeros(len(kinds), dtype=np.int64)
         reached = np.zeros((len(kinds), 3))
         for k in np.unique(kinds):
             sel = np.flatnonzero(kinds == k)
-            goal = box_corners(relative(pose[sel], target[sel]), cfg.box_length[k], cfg.box_width[k])  # (a, 4, 2)
-            corners = self.final_corners(k)  # (N, 4, 2)
-            dist = np.linalg.norm(goal[:, None] - corners[None], axis=-1).mean(-1)  # (a, N)
-            ids[sel] = dist.argmin(1)
+            goal = relative(pose[sel], target[sel])  # (a, 3) target in each start frame
+            final = self.trajectories[k][:, -1]  # (N, 3)
+            spread = 0.5 * (cfg.box_length[k] ** 2 + cfg.box_width[k] ** 2)
+            d2 = ((goal[:, None, 0] - final[None, :, 0]) ** 2 + (goal[:, None, 1] - final[None, :, 1]) ** 2
+                  + spread * (1.0 - np.cos(goal[:, None, 2] - final[None, :, 2])))
+            ids[sel] = d2.argmin(1)
             reached[sel] = compose(pose[sel], self.trajectories[k][ids[sel], -1])
         return ids, reached
 
