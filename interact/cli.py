@@ -315,8 +315,8 @@ def _cmd_bench_sim(args) -> int:
 def _cmd_datagen(args) -> int:
     from interact.bench.datagen import DatagenConfig, generate
 
-    config = DatagenConfig(scenarios=args.scenarios, seed=args.seed, suites=tuple(args.suites.split(",")),
-                           start=args.start)
+    suites = {} if args.suites is None else {"suites": tuple(args.suites.split(","))}
+    config = DatagenConfig(scenarios=args.scenarios, seed=args.seed, start=args.start, **suites)
     manifest = generate(args.out, config, workers=args.workers)
     print(f"{len(manifest['shards'])} shards in {args.out} (manifest.json), {len(manifest['failed'])} failed")
     for failure in manifest["failed"]:
@@ -333,8 +333,9 @@ def _cmd_predict_eval(args) -> int:
     if not (data / "manifest.json").exists():
         # Held-out by construction: scenario indices (and so seeds) far above any training batch's.
         print(f"generating {args.scenarios} held-out scenarios in {data} ...", file=sys.stderr)
-        generate(data, DatagenConfig(scenarios=args.scenarios, validation_fraction=1.0, start=EVAL_START,
-                                     suites=tuple(args.suites.split(","))), workers=1)
+        suites = {} if args.suites is None else {"suites": tuple(args.suites.split(","))}
+        generate(data, DatagenConfig(scenarios=args.scenarios, validation_fraction=1.0, start=EVAL_START, **suites),
+                 workers=args.workers)
     predictors = {name: make_predictor(name) for name in args.predictors.split(",")}
     report = run_predict_eval(data, predictors, args.max_logs, args.samples, args.seed,
                               None if args.av2 == "" else args.av2)
@@ -458,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("datagen", help="multi-agent SUMO logs for training the learned predictor")
     p.add_argument("--out", required=True, help="output directory (train/, validation/, manifest.json)")
     p.add_argument("--scenarios", type=int, default=400, help="number of scenarios (one shard each)")
-    p.add_argument("--suites", default="lane-change", help="suites whose scenario types are re-seeded")
+    p.add_argument("--suites", default=None, help="suites whose scenario types are re-seeded (default: all types)")
     p.add_argument("--start", type=int, default=0, help="first scenario index (a later batch continues)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="worker processes")
@@ -481,8 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="datagen folder whose validation/ shards are evaluated (generated when missing)")
     p.add_argument("--predictors", default="cv", help="predictor names, comma separated")
     p.add_argument("--scenarios", type=int, default=150, help="held-out scenarios to generate when --data is missing")
-    p.add_argument("--suites", default="lane-change", help="suites of the generated held-out scenarios")
+    p.add_argument("--suites", default=None, help="suites of the generated held-out scenarios (default: all types)")
     p.add_argument("--max-logs", type=int, default=None, help="evaluate only the first N shards")
+    p.add_argument("--workers", type=int, default=2, help="worker processes generating the held-out scenarios")
     p.add_argument("--samples", type=int, default=6, help="samples per situation for min-over-samples figures")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--av2", default=str(_SHARED_AV2), help="folder of Argoverse 2 scenes for the zero-shot ADE "

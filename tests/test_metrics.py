@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from interact.core.roadmap import Lane, RoadMap
+from interact.core.dynamics import center_xy
+from interact.core.geometry import interpolate_polyline
+from interact.core.roadmap import Lane, LaneKind, RoadMap
 from interact.core.types import AgentType, Route, VehicleParams
 from interact.scenes.synthetic import RoadSpec, build_road, lane_ids_along
 from interact.sim import metrics as m
@@ -135,6 +137,75 @@ def test_driving_direction_thresholds(distance, expected):
     assert result.score == expected
     # The same drive on the east lane goes with the traffic.
     assert m.driving_direction_compliance(make_log(ego_run(speed), road=road, route=Route(("east",)))).score == 1.0
+
+
+def junction_road():
+    """A four-way junction at the origin: approach ``w_in`` (y = -1.75, eastbound) and exit ``n_out``
+    (x = 1.75, northbound) joined by the left-turn connector ``left`` (radius 13.25 m about (-11.5, 11.5)), plus
+    the straight connectors it crosses at about 137 deg to their direction: ``e_straight`` (westbound, y = 1.75)
+    and ``n_straight`` (southbound, x = -1.75). They come first, so a point lookup reports them before ``left``."""
+    w, r = 3.5, 13.25
+    theta = np.linspace(-np.pi / 2, 0.0, 40)
+    arc = np.stack([-11.5 + r * np.cos(theta), 11.5 + r * np.sin(theta)], axis=-1)
+
+    def lane(lane_id, pts, kind=LaneKind.DRIVING, succ=(), pred=()):
+        return Lane(lane_id, np.asarray(pts, float), np.full(len(pts), w), 15.0, kind=kind, successors=succ,
+                    predecessors=pred)
+
+    lanes = [
+        lane("e_straight", [[11.5, 1.75], [-11.5, 1.75]], LaneKind.CONNECTOR),
+        lane("n_straight", [[-1.75, 11.5], [-1.75, -11.5]], LaneKind.CONNECTOR),
+        lane("w_in", [[-80.0, -1.75], [-11.5, -1.75]], succ=("left",)),
+        lane("left", arc, LaneKind.CONNECTOR, succ=("n_out",), pred=("w_in",)),
+        lane("n_out", [[1.75, 11.5], [1.75, 80.0]], pred=("left",)),
+    ]
+    return RoadMap({lane.id: lane for lane in lanes})
+
+
+def left_turn(road, speed=8.0):
+    """Rear-axle states of an ego whose centre drives ``w_in`` -> ``left`` -> ``n_out`` at ``speed`` [m/s]."""
+    xy, s = road.chain_polyline(("w_in", "left", "n_out"))
+    s_centre = np.arange(40.0, 110.0, speed * DT)
+    centre, heading = interpolate_polyline(xy, s, s_centre)
+    heading = np.unwrap(heading)
+    states = np.zeros((len(s_centre), 7))
+    states[:, 0] = centre[:, 0] - D * np.cos(heading)
+    states[:, 1] = centre[:, 1] - D * np.sin(heading)
+    states[:, 2], states[:, 3] = heading, speed
+    return states
+
+
+def test_driving_direction_follows_the_driven_connector_through_a_junction():
+    road = junction_road()
+    ego = left_turn(road)
+    log = make_log(ego, road=road, route=Route(("w_in", "left", "n_out")))
+    here = road.lanes_at(center_xy(ego, log.vehicle))
+    assert np.isin(here[:, 0], [road.lane_index["e_straight"], road.lane_index["n_straight"]]).sum() >= 8
+    lanes = m.driven_lanes(log)
+    names = [road.lane_ids[i] for i in lanes]
+    assert set(names) == {"w_in", "left", "n_out"}
+    assert names == sorted(names, key=("w_in", "left", "n_out").index)  # in driving order, never back
+    result = m.driving_direction_compliance(log)
+    assert result.score == 1.0 and result.details["max_negative_progress_m"] < 1e-6
+    # The same turn driven backwards (reversing from n_out to w_in) is wrong-way driving on every lane.
+    back = ego[::-1].copy()
+    back[:, 3] = -back[:, 3]
+    reverse = m.driving_direction_compliance(make_log(back, road=road, route=Route(("w_in", "left", "n_out"))))
+    assert reverse.score == 0.0 and reverse.details["max_negative_progress_m"] > DIRECTION_BACKWARD_M
+
+
+DIRECTION_BACKWARD_M = 7.0
+"""[m] in 1 s at 8 m/s, beyond nuPlan's 6 m violation threshold."""
+
+
+def test_wrong_way_connector_counts_when_no_lane_of_the_ego_holds_it():
+    # Driving the southbound n_straight connector northwards: it is the only lane there, so it is the ego's.
+    road = junction_road()
+    ego = ego_run(8.0, steps=20, x0=-1.75 - D, y=-10.0 - D, heading=np.pi / 2)
+    ego[:, 0] = -1.75
+    ego[:, 1] = -11.0 - D + 8.0 * DT * np.arange(21)
+    result = m.driving_direction_compliance(make_log(ego, road=road, route=Route(("w_in", "left", "n_out"))))
+    assert result.score == 0.0
 
 
 def test_speed_limit_compliance():

@@ -47,6 +47,19 @@ def _check_feasible(result, scene, max_accel=4.05 + 1e-9):
     assert np.abs(states[:, StateIndex.STEER]).max() <= np.pi / 3 + 1e-12
 
 
+def _check_reference(result, scene):
+    """A non-emergency plan is the selected proposal's IDM reference (tuplan_garage's output), tracked once by the
+    closed-loop controller: path poses from the ego's projection, IDM speeds within the IDM's bounds."""
+    traj = result.trajectory
+    assert traj.poses.shape == (81, 3) and traj.speed.shape == (81,) and traj.acceleration.shape == (81,)
+    assert traj.dt == pytest.approx(0.1) and traj.controls is None
+    np.testing.assert_array_equal(traj.poses, result.extras["reference_poses"])
+    np.testing.assert_array_equal(traj.speed, result.extras["idm_speed"][result.selected])
+    assert traj.speed[0] == pytest.approx(scene.ego.speed) and traj.speed.min() >= 0.0
+    assert -CFG.decel_max - 1e-9 <= traj.acceleration[1:].min() and traj.acceleration[1:].max() <= CFG.accel_max
+    np.testing.assert_allclose(traj.speed[1:], traj.speed[:-1] + 0.1 * traj.acceleration[1:], atol=1e-9)
+
+
 # ------------------------------------------------------------------------------------------------ IDM
 def test_idm_free_road_converges_to_target_speed():
     v, v_target = np.array([0.0, 5.0, 14.0]), 10.0
@@ -118,7 +131,7 @@ def test_plan_contract(free_result):
         assert result.scores[name].shape == (15,)
     assert result.selected == int(np.argmax(result.scores["total"]))
     assert set(result.timings_ms) == {"proposals", "prediction", "simulation", "scoring", "total"}
-    _check_feasible(result, scene)
+    _check_reference(result, scene)
 
 
 def test_free_road_picks_the_fastest_centreline_proposal(free_result):
@@ -134,14 +147,14 @@ def test_stopped_vehicle_ahead_brakes_without_collision():
     scene = make_scene(ego_s=50.0, ego_speed=10.0, vehicles=[Vehicle(1, 95.0, 0.0)])
     result = PDMClosedPlanner().plan(scene)
     assert not result.fell_back and not result.extras["emergency_brake"]
-    _check_feasible(result, scene)
+    _check_reference(result, scene)
     traj, a = result.trajectory, scene.agents
     assert traj.speed[-1] < 0.5
     heading = traj.poses[:, 2]
     centre = traj.poses[:, :2] + scene.vehicle.rear_axle_to_center * np.stack([np.cos(heading), np.sin(heading)], -1)
     gap = box_distance(centre, heading, scene.vehicle.length, scene.vehicle.width,
                        a.current_xy()[0], a.heading[0, -1], a.length[0], a.width[0])
-    assert gap.min() > 0.0  # the tracker lags the IDM reference (>= 1 m gap) a little
+    assert gap.min() >= CFG.min_gap_to_lead_agent - 0.05  # the IDM stops s_0 behind it
     assert result.scores["no_collision"][result.selected] == 1.0
 
 
@@ -181,8 +194,8 @@ def test_lane_drop_where_the_ego_lane_ends_never_raises(ego_s):
     scene = make_scene(RoadSpec(drop_at=160.0), ego_lane=0, ego_s=ego_s, ego_speed=10.0, goal_lane=1)
     result = PDMClosedPlanner().plan(scene)
     assert not result.fell_back, result.error
-    # The path ends with the lane, so the tracker brakes hard at its end: feasible, not comfortable.
-    _check_feasible(result, scene, max_accel=15.0)
+    # The path ends with the lane (the free-road leader at its end), so the IDM stops there.
+    _check_reference(result, scene)
     assert result.trajectory.speed[-1] < 0.5
 
 
@@ -222,7 +235,7 @@ def test_scene_without_agents_and_speed_limit_switch():
         result = planner.plan(scene)
         assert not result.fell_back, result.error
         assert result.selected == 4
-        _check_feasible(result, scene)
+        _check_reference(result, scene)
 
 
 def test_braking_fallback_without_a_lane_brakes_straight(monkeypatch):
@@ -242,3 +255,28 @@ def test_forecast_ignores_objects_beyond_the_map_radius():
     prediction = forecast(scene, CFG, scene.vehicle)
     assert prediction.horizon == 80 and prediction.num_anchors == 1
     np.testing.assert_array_equal(prediction.valid[0, :, 0], [True, False, True])
+
+
+def test_closed_loop_stops_behind_a_parked_car_and_stays_stopped():
+    # nuPlan's two-stage controller (PlannerDriver: LQR + bicycle with actuator lags) tracks each plan one step.
+    # Tracking a tracked rollout lagged the IDM twice and ran into the car from 35 m at 8.4 m/s.
+    from interact.core.dynamics import center_xy
+    from interact.core.types import Agents, AgentType, Route
+    from interact.scenes.synthetic import build_road, lane_ids_along
+    from interact.sim.engine import PlannerDriver
+
+    spec = RoadSpec(num_lanes=1, length=300.0, speed_limit=15.0)
+    road, vehicle = build_road(spec), make_scene().vehicle
+    x_car = 20.0 + EGO_FRONT + 35.0 + 2.25
+    full = np.ones((1, 10))
+    parked = Agents(("parked",), np.array([AgentType.VEHICLE], np.int8), np.array([4.5]), np.array([2.0]),
+                    x_car * full, 0 * full, 0 * full, 0 * full, 0 * full, full.astype(bool))
+    driver = PlannerDriver(PDMClosedPlanner(), road, Route(lane_ids_along(spec, road, 0)), vehicle)
+    state, gaps, speeds = np.array([20.0, 0.0, 0.0, 8.4, 0.0, 0.0, 0.0]), [], []
+    for t in range(150):
+        state = driver.step(state, parked, t)
+        gaps.append(float(box_distance(center_xy(state, vehicle), state[2], vehicle.length, vehicle.width,
+                                       np.array([x_car, 0.0]), 0.0, 4.5, 2.0)))
+        speeds.append(state[StateIndex.SPEED])
+    assert min(gaps) > 0.5  # s_0 = 1 m less the tracker's stopping tail (nuPlan's 0.5 / s stop controller)
+    assert max(speeds[-30:]) <= 0.05  # at a standstill (nuPlan's stopped speed) for the last 3 s

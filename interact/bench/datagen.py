@@ -22,6 +22,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import hashlib
 import json
+import multiprocessing
 import os
 import tempfile
 import traceback
@@ -47,6 +48,8 @@ DATAGEN_SEED_BASE = 500_000
 DATAGEN_VERSION = 1
 EXCLUDED_SUITES = ("smoke", "demo")
 """Selections of other suites' scenarios (CI and the demo), not scenario types of their own."""
+SCENARIO_TYPE_SUITES = tuple(name for name in SUITES if name not in EXCLUDED_SUITES)
+"""Every suite that is a scenario type: the default of ``interact datagen`` and ``interact predict-eval``."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +66,7 @@ class DatagenConfig:
     """Steps between two anchor draws of the anchor-following ego (2 s)."""
     seed: int = 0
     """Seed of the draws (ego mode, ego parameters, anchors); scenario seeds are DATAGEN_SEED_BASE + index."""
-    suites: tuple[str, ...] = ("lane-change",)
+    suites: tuple[str, ...] = SCENARIO_TYPE_SUITES
     """Benchmark suites whose scenario types are re-seeded (round robin over their scenarios)."""
     start: int = 0
     """First scenario index (a later batch with other suites continues the index range of an earlier one)."""
@@ -203,10 +206,43 @@ def generate_one(index: int, out_dir: str | os.PathLike, config: DatagenConfig) 
 
 def _worker(args) -> dict:
     index, out_dir, config = args
+    marker = Path(out_dir) / ".running" / str(index)
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.touch()  # left behind if SUMO takes the process down: names the scenario that crashed
     try:
         return generate_one(index, out_dir, config)
     except Exception:  # noqa: BLE001 - one failed scenario must not end the run; it is listed
         return {"index": index, "error": traceback.format_exc()}
+    finally:
+        marker.unlink(missing_ok=True)
+
+
+def _run_pool(jobs: list, workers: int, out_dir: Path, done) -> None:
+    """Run ``jobs`` on a spawn process pool; a worker that dies (a SUMO crash) costs only its scenario: the pool
+    is restarted for the rest, and the scenarios that were running then are retried alone once, then listed."""
+    # spawn: libsumo is one global simulation per process, a fork would share the parent's state.
+    ctx = multiprocessing.get_context("spawn")
+    running = out_dir / ".running"
+    pending = list(jobs)
+    while pending:
+        broken: list = []
+        with cf.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+            futures = {pool.submit(_worker, job): job for job in pending}
+            for future in cf.as_completed(futures):
+                try:
+                    done(future.result())
+                except cf.process.BrokenProcessPool:
+                    broken.append(futures[future])
+        crashed = {int(p.name) for p in running.glob("*")} if running.is_dir() else set()
+        pending = [job for job in broken if job[0] not in crashed]
+        for job in (job for job in broken if job[0] in crashed):
+            (running / str(job[0])).unlink(missing_ok=True)
+            with cf.ProcessPoolExecutor(1, mp_context=ctx) as alone:
+                try:
+                    done(alone.submit(_worker, job).result())
+                except cf.process.BrokenProcessPool:
+                    done({"index": job[0], "error": "the worker process died (SUMO crashed) twice on this scenario"})
+                    (running / str(job[0])).unlink(missing_ok=True)
 
 
 def generate(out_dir: str | os.PathLike, config: DatagenConfig = DatagenConfig(), workers: int = 1,
@@ -223,11 +259,11 @@ def generate(out_dir: str | os.PathLike, config: DatagenConfig = DatagenConfig()
             entries.append(_worker(job))
             bar.update()
     else:
-        ctx = __import__("multiprocessing").get_context("spawn")
-        with cf.ProcessPoolExecutor(workers, mp_context=ctx, max_tasks_per_child=8) as pool:
-            for entry in pool.map(_worker, jobs):
-                entries.append(entry)
-                bar.update()
+        def done(entry: dict) -> None:
+            entries.append(entry)
+            bar.update()
+
+        _run_pool(jobs, workers, out_dir, done)
     bar.close()
     manifest = {"format": "interact-datagen", "version": DATAGEN_VERSION, "seed_base": DATAGEN_SEED_BASE, "dt": DT,
                 "batches": [], "shards": [], "failed": []}

@@ -27,10 +27,11 @@ One planning cycle, as ``AbstractPDMClosedPlanner._get_closed_loop_trajectory``:
 5. emergency brake: if the best proposal's time to an at-fault collision is <= 2 s and the ego is at most
    5 m/s fast, brake to standstill; otherwise the best proposal is unrolled to 80 steps (8 s).
 
-The output trajectory is the LQR + bicycle rollout of the 8 s reference, so it starts at the ego state and
-is dynamically feasible by construction. Over its first 3 s it matches the scored simulated proposal to
-well below a millimetre (the tracker's 1 s look-ahead reaches the end of the 4 s reference only later; the
-profile fits over 41 and 81 poses differ negligibly before that).
+The output trajectory is the best proposal's IDM reference itself (path poses, IDM speeds and accelerations; no
+controls), as tuplan_garage returns it: the closed-loop controller tracks it once, which is exactly the motion the
+score simulated (step 3). Returning the tracked rollout instead would have it tracked twice, and the tracker lags a
+braking reference (its speed target is the reference's 1 s ahead): a rollout of an IDM stop that ends 1 m (s_0)
+behind a stopped car itself ends at the car, and tracking that again runs into it.
 
 Where this differs from tuplan_garage (each for a reason given at the code):
 
@@ -39,7 +40,6 @@ Where this differs from tuplan_garage (each for a reason given at the code):
 * the IDM speed is clamped at 0 (the reference never asks the tracker to reverse);
 * the emergency stop is a bicycle rollout at -4.05 m/s^2 with the steering held, instead of PDM's straight
   poses spaced by a P-controller's "correcting velocity" that nuPlan's tracker then follows;
-* the output is the tracked rollout rather than the IDM reference poses (see above);
 * the centreline is cut ``path_length`` ahead of the ego instead of a 30-roadblock search window; scenes
   carry no traffic lights, so there are no red-light pseudo-objects.
 
@@ -532,8 +532,9 @@ class PDMClosedPlanner:
         if emergency:
             trajectory = _straight_braking(scene, vehicle, cfg.trajectory_steps, cfg.emergency_decel)
         else:
-            controls, states = track(state0, proposals.poses[selected][None], vehicle, cfg.lqr)
-            trajectory = trajectory_from_states(states[0], controls[0])
+            # Trajectory.acceleration[k] is the acceleration that led to pose k (the ego's own at k = 0).
+            trajectory = Trajectory(poses=proposals.poses[selected].copy(), speed=proposals.speed[selected].copy(),
+                                    acceleration=np.append(scene.ego.acceleration, proposals.acceleration[selected]))
         timings["simulation"] += _ms(t)
         timings["total"] = _ms(t_start)
 
