@@ -158,3 +158,26 @@ def test_reference_scene_lane_change_into_the_route_lane(reference):
     assert result.scores["no_collision"][result.selected] == 1.0
     pdm = PDMClosedPlanner().plan(reference)
     assert abs(pdm.trajectory.poses[40, 1]) < 0.5
+
+
+def test_brakes_when_every_plan_is_inadmissible():
+    """Stopped cars across all three lanes 4 m ahead at 10 m/s: no plan can stop in time and leaving the road
+    scores 0 as well, so every plan scores 0 and INTERACT stops instead of taking an arbitrary plan; with the
+    switch off it does not."""
+    scene = dense_traffic_scene(seed=0)
+    ego = replace(scene.ego, speed=10.0)
+    ys = np.array([0.0, 3.5, 7.0])
+    n, h = len(ys), 21
+    cx = ego.x + scene.vehicle.front_length + 4.0 + 2.25
+    wall = Agents(tuple(f"stopped_{i}" for i in range(n)), np.zeros(n, np.int8), np.full(n, 4.5), np.full(n, 1.8),
+                  np.full((n, h), cx), np.repeat(ys[:, None], h, 1), np.zeros((n, h)), np.zeros((n, h)),
+                  np.zeros((n, h)), np.ones((n, h), bool))
+    blocked = replace(scene, ego=ego, agents=wall)
+    result = InteractPlanner(FAST).plan(blocked)
+    assert not result.fell_back, result.error
+    assert result.extras["emergency_brake"]
+    speed = result.trajectory.speed
+    # Braking at ~4 m/s^2 (the LQR-tracked stop lags the 4.05 m/s^2 profile a little), then standing.
+    assert np.all(np.diff(speed) <= 1e-9) and speed[30] < 0.2 * ego.speed and speed[-1] < 0.1
+    free = InteractPlanner(replace(FAST, brake_when_inadmissible=False)).plan(blocked)
+    assert not free.extras["emergency_brake"]

@@ -53,6 +53,14 @@ class InteractConfig:
     constant speed, so a tracker always has a reference (nuPlan/PDM output 8 s)."""
     seed: int = 0
     """Base seed; each cycle draws from ``default_rng([seed, scene.timestep])``."""
+    brake_when_inadmissible: bool = True
+    """When every refined plan's discrete PDM score is 0 (each collides, leaves the drivable area or drives against
+    traffic under its own prediction), execute a controlled stop at ``emergency_decel`` instead of an arbitrary argmax among
+    zeros. Our choice: the paper does not say what happens then; PDM-Closed's emergency brake is the
+    precedent (REFERENCE §2.4). Without it the ego kept rolling into a parked car, alternating between plans
+    that all score 0."""
+    emergency_decel: float = 4.05
+    """Deceleration [m/s^2] of that stop (PDM's ``min_long_accel = -4.05``)."""
 
 
 class InteractPlanner:
@@ -135,8 +143,14 @@ class InteractPlanner:
         terms = self._terms(refined[:, None], ctx, norm)
         total = terms.total[:, 0]
         selected = int(np.argmax(total))
-        trajectory = extend_plan(refined[selected], refined_u[selected], anchors.paths[selected],
-                                 cfg.output_steps, vehicle, cfg.lqr)
+        # Admissibility is judged by the discrete PDM score: the continuous surrogate is positive by design.
+        emergency = cfg.brake_when_inadmissible and not np.any(score_discrete(refined[:, None], ctx, norm).total > 0)
+        if emergency:
+            trajectory = braking_fallback(scene, vehicle, steps=cfg.output_steps, decel=cfg.emergency_decel,
+                                          lqr=cfg.lqr)
+        else:
+            trajectory = extend_plan(refined[selected], refined_u[selected], anchors.paths[selected],
+                                     cfg.output_steps, vehicle, cfg.lqr)
         timings["selection"] = _ms(t)
         timings["total"] = _ms(t_start)
 
@@ -147,6 +161,7 @@ class InteractPlanner:
             predictions=prediction, scores=scores, timings_ms=timings,
             extras={"anchor_labels": anchors.labels, "trust_weights": weights, "cem_history": history,
                     "progress_norm_m": norm, "num_candidates": len(anchors.candidate_scores),
+                    "emergency_brake": bool(emergency),
                     "cem_samples_xy": samples_xy, "cem_elite_mask": elite_mask},
         )
 
