@@ -212,6 +212,11 @@ def _cmd_latency(args) -> int:
         if f"{key}_ms" in out:
             print(f"  {key:<11} median {out[key + '_ms']:7.1f} ms   p95 {out[key + '_p95_ms']:7.1f} ms")
     print(f"  pdm-closed  median {out['pdm_closed_ms']:7.1f} ms   p95 {out['pdm_closed_p95_ms']:7.1f} ms")
+    for prefix in ("", "crowded_"):
+        if f"{prefix}prediction_ms_per_token" in out:
+            print(f"  learned prediction, {out[prefix + 'prediction_num_anchors']} anchors x "
+                  f"{out[prefix + 'prediction_num_agents']} agents: {out[prefix + 'prediction_ms_per_token']:.2f} ms "
+                  f"per token (model step {out[prefix + 'prediction_step_ms']:.2f} ms)")
     print(f"  ratio {args.planner} / pdm-closed (wall medians): {out['ratio_to_pdm_closed']:.2f}")
     return 0
 
@@ -499,6 +504,14 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (InvalidSceneError, SceneImportError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except Exception as exc:
+        # A missing or invalid learned-predictor checkpoint (its message names the file). Looked up in
+        # sys.modules: only a command that loaded the predictor can raise it, and the CLI must not import torch.
+        checkpoint = sys.modules.get("interact.prediction.smart.checkpoint")
+        if checkpoint is None or not isinstance(exc, checkpoint.CheckpointError):
+            raise
         print(f"error: {exc}", file=sys.stderr)
         return 2
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 from smart_fixtures import TINY_MODEL, synthetic_vocabulary, tiny_model
 
-from interact.prediction.smart.model import Batch, next_token_loss
+from interact.prediction.smart.model import NEG, Batch, Block, ModelConfig, next_token_loss
 
 
 @pytest.fixture(scope="module")
@@ -77,8 +77,9 @@ def test_logits_invariant_to_global_rotation_and_translation(model):
 
 
 @torch.no_grad()
-def test_incremental_steps_equal_the_full_forward(model):
-    batch = _batch(t=8)
+@pytest.mark.parametrize("agents", [6, 3])  # 3: fewer agents than agent_neighbours
+def test_incremental_steps_equal_the_full_forward(model, agents):
+    batch = _batch(a=agents, t=8)
     full = model(batch)
     head = Batch(*(x[:, :, :3] for x in batch[:3]), *batch[3:])
     feats, cache = model(head, return_cache=True)
@@ -106,3 +107,30 @@ def test_loss_is_smoothed_cross_entropy_and_backpropagates():
     # Without smoothing the loss is the plain cross-entropy over the agent's own vocabulary.
     plain, _ = next_token_loss(logits, target[sel], model.vocab_mask[kind], 0.0)
     torch.testing.assert_close(plain, torch.nn.functional.cross_entropy(logits, target[sel]))
+
+
+@torch.no_grad()
+def test_block_attention_equals_the_per_pair_formula():
+    """``Block``'s batched products give the docstring's per-pair attention: score_s = (q . k_s + (W_kr^T q) .
+    r_s) / sqrt(d), masked softmax, y = sum_s p_s v_s + W_vr sum_s p_s r_s; no source -> zero output."""
+    torch.manual_seed(0)
+    cfg = ModelConfig(dropout=0.0)
+    block = Block(cfg).double().eval()
+    n, s, h, hd, r_dim = 7, 5, cfg.hidden, cfg.heads, cfg.rel_dim
+    d = h // hd
+    x, kv = torch.randn(n, h, dtype=torch.float64), torch.randn(n, s, 2 * h, dtype=torch.float64)
+    rel = torch.randn(n, s, r_dim, dtype=torch.float64)
+    mask = torch.rand(n, s) > 0.3
+    mask[0] = False  # a destination without sources
+    q = block.q(block.ln_q(x))
+    qk, qr = q[:, :h].reshape(n, hd, d), q[:, h:].reshape(n, hd, r_dim)
+    k, v = kv[..., :h].reshape(n, s, hd, d), kv[..., h:].reshape(n, s, hd, d)
+    score = (torch.einsum("nhd,nshd->nsh", qk, k) + torch.einsum("nhr,nsr->nsh", qr, rel)) / math.sqrt(d)
+    p = torch.softmax(score.masked_fill(~mask[..., None], NEG), dim=1) * mask[..., None]
+    y = (torch.einsum("nsh,nshd->nhd", p, v).reshape(n, h)
+         + block.rel_v(torch.einsum("nsh,nsr->nhr", p, rel).reshape(n, -1)))
+    expected = x + block.out(y)
+    expected = expected + block.ff(block.ln_ff(expected))
+    torch.testing.assert_close(block(x, kv, rel, mask), expected, rtol=0, atol=1e-12)
+    no_source = x[:1] + block.out(torch.zeros(1, h, dtype=torch.float64))
+    torch.testing.assert_close(expected[:1], no_source + block.ff(block.ln_ff(no_source)), rtol=0, atol=1e-12)

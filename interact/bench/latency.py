@@ -1,7 +1,9 @@
 """Planner latency on the reference scene, with PDM-Closed measured in the same process.
 
 Runs of the planner under test and of PDM-Closed are interleaved, so both see the same machine
-load; medians and 95th percentiles are reported per stage, plus the ratio of the medians.
+load; medians and 95th percentiles are reported per stage, plus the ratio of the medians. With the
+learned predictor, its per-token cost (``prediction_latency``) is reported too, on the scene and on a
+crowded one (``crowded_scene``: the predictor's 40-agent budget case).
 """
 
 from __future__ import annotations
@@ -13,6 +15,25 @@ from tqdm import tqdm
 
 from interact.core.types import Scene
 from interact.planning.registry import make_planner
+from interact.scenes.synthetic import RoadSpec, dense_traffic_scene
+
+
+def crowded_scene() -> Scene:
+    """48 agents on a 4-lane road with 6-12 m gaps, 41 of them (and the ego) within the learned predictor's
+    80 m agent radius: the agent count of the predictor's latency budget."""
+    return dense_traffic_scene(seed=0, spec=RoadSpec(num_lanes=4, length=180.0), ego_s=90.0, gap_range=(6.0, 12.0))
+
+
+def learned_prediction_latency(planner, scene: Scene, repeat: int, prefix: str = "") -> dict:
+    """``prediction_ms_per_token`` (median over ``repeat``), ``prediction_step_ms`` and the rolled agent count
+    of the planner's learned predictor on ``scene``, for the anchors the planner generates there."""
+    from interact.prediction.smart.predictor import prediction_latency
+
+    anchors = planner.plan(scene).anchors
+    out = prediction_latency(planner.predictor, scene, anchors, repeat=repeat)
+    return {f"{prefix}prediction_ms_per_token": out["prediction_ms_per_token"],
+            f"{prefix}prediction_step_ms": out["step_ms"], f"{prefix}prediction_num_agents": out["num_agents"],
+            f"{prefix}prediction_num_anchors": out["num_anchors"]}
 
 
 def measure_latency(
@@ -47,4 +68,9 @@ def measure_latency(
     out["pdm_closed_p95_ms"] = float(np.percentile(base_wall, 95))
     out["ratio_to_pdm_closed"] = out["wall_ms"] / out["pdm_closed_ms"]
     out["fallbacks"] = fallbacks
+    if predictor.startswith("smart"):
+        out.update(learned_prediction_latency(under_test, scene, repeat))
+        crowded = crowded_scene()
+        out["crowded_num_agents"] = crowded.agents.num
+        out.update(learned_prediction_latency(under_test, crowded, repeat, prefix="crowded_"))
     return out

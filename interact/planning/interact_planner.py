@@ -54,11 +54,11 @@ class InteractConfig:
     seed: int = 0
     """Base seed; each cycle draws from ``default_rng([seed, scene.timestep])``."""
     brake_when_inadmissible: bool = True
-    """When every refined plan's discrete PDM score is 0 (each collides, leaves the drivable area or drives against
-    traffic under its own prediction), execute a controlled stop at ``emergency_decel`` instead of an arbitrary argmax among
-    zeros. Our choice: the paper does not say what happens then; PDM-Closed's emergency brake is the
-    precedent (REFERENCE §2.4). Without it the ego kept rolling into a parked car, alternating between plans
-    that all score 0."""
+    """When every refined plan's discrete PDM score is 0 (each collides, leaves the drivable area or drives
+    against traffic under its own prediction), execute a controlled stop at ``emergency_decel`` instead of an
+    arbitrary argmax among near-zero surrogate scores. Our choice: the paper does not say what happens then;
+    PDM-Closed's emergency brake is the precedent (REFERENCE §2.4). Without it the ego kept rolling into a
+    parked car, alternating between plans that all score 0."""
     emergency_decel: float = 4.05
     """Deceleration [m/s^2] of that stop (PDM's ``min_long_accel = -4.05``)."""
 

@@ -113,7 +113,8 @@ class Cache(NamedTuple):
     """State of an incremental rollout: the last W steps (index 0 = latest) of the poses ``pose`` (B, A, W, 3)
     and ``valid`` (B, A, W) and, per agent layer, the temporal keys/values ``kv`` (B, A, W, 2h); the encoded
     map ``map_pose`` (Bm, M, 3), ``map_valid`` (Bm, M) and per agent layer its map->agent keys/values
-    ``map_kv`` (Bm, M, 2h) (Bm = 1 when shared); the agents' static attributes (B, A[, 2])."""
+    ``map_kv`` (Bm, M, 2h) (Bm = 1 when shared); the agents' vocabulary types ``kind`` (B, A) and their
+    per-agent input embedding ``agent_emb`` (B, A, h) (``SmartModel.agent_embedding``, computed once)."""
 
     pose: torch.Tensor
     valid: torch.Tensor
@@ -122,8 +123,7 @@ class Cache(NamedTuple):
     map_valid: torch.Tensor
     map_kv: tuple[torch.Tensor, ...]
     kind: torch.Tensor
-    agent_type: torch.Tensor
-    size: torch.Tensor
+    agent_emb: torch.Tensor
 
     def expand(self, batch: int) -> Cache:
         """The cache of a batch-1 prefill repeated for ``batch`` rollouts (views; the map stays batch 1)."""
@@ -131,7 +131,7 @@ class Cache(NamedTuple):
             return t.expand(batch, *t.shape[1:])
 
         return self._replace(pose=ex(self.pose), valid=ex(self.valid), kv=tuple(map(ex, self.kv)),
-                             kind=ex(self.kind), agent_type=ex(self.agent_type), size=ex(self.size))
+                             kind=ex(self.kind), agent_emb=ex(self.agent_emb))
 
 
 def wrap(angle: torch.Tensor) -> torch.Tensor:
@@ -184,7 +184,7 @@ class Fourier(nn.Module):
         self.dim = dims * (2 * bands + 1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a = 2 * math.pi * x[..., None] * self.freqs
+        a = x[..., None] * (2 * math.pi * self.freqs)  # the scale on the (D, F) frequencies, not on every pair
         return torch.cat([a.cos(), a.sin(), x[..., None]], -1).flatten(-2)
 
 
@@ -234,15 +234,18 @@ class Block(nn.Module):
         unmasked sources; a destination without any source gets a zero attention output."""
         shape, hd, d, r_dim = x.shape, self.heads, self.head_dim, self.rel_dim
         h = hd * d
-        q = self.q(self.ln_q(x)).reshape(-1, 1, h + hd * r_dim)
-        n = q.shape[0]
+        q = self.q(self.ln_q(x)).reshape(-1, h + hd * r_dim)
+        n, scale = q.shape[0], 1.0 / math.sqrt(d)
         kv = kv.reshape(n, -1, 2, hd, d)
-        r = rel.reshape(n, kv.shape[1], 1, r_dim)
-        score = ((q[..., :h].reshape(n, 1, hd, d) * kv[:, :, 0]).sum(-1)
-                 + (q[..., h:].reshape(n, 1, hd, r_dim) * r).sum(-1))  # (n, S, heads)
-        m = mask.reshape(n, -1, 1)
-        att = (torch.softmax((score / math.sqrt(d)).masked_fill(~m, NEG), dim=1) * m)[..., None]
-        y = (att * kv[:, :, 1]).sum(1).reshape(n, h) + self.rel_v((att * r).sum(1).reshape(n, hd * r_dim))
+        r = rel.reshape(n, kv.shape[1], r_dim)
+        # The relation terms are batched products over the S sources, (n, S, R) @ (n, R, heads), and the
+        # scale folds into the same call: few, larger ops (the rollout's cost is per-op overhead).
+        score = torch.baddbmm((q[:, None, :h].reshape(n, 1, hd, d) * kv[:, :, 0]).sum(-1), r,
+                              q[:, h:].reshape(n, hd, r_dim).transpose(1, 2), beta=scale, alpha=scale)
+        off = ~mask.reshape(n, -1, 1)
+        att = torch.softmax(score.masked_fill(off, NEG), dim=1).masked_fill(off, 0.0)  # (n, S, heads)
+        y = ((att[..., None] * kv[:, :, 1]).sum(1).reshape(n, h)
+             + self.rel_v(torch.bmm(att.transpose(1, 2), r).reshape(n, hd * r_dim)))
         x = x + self.drop(self.out(y.reshape(shape)))
         return x + self.drop(self.ff(self.ln_ff(x)))
 
@@ -292,14 +295,18 @@ class SmartModel(nn.Module):
         emb = self.token_mlp(self.token_corners) + self.motion_emb(self.token_motion)
         return torch.cat([emb, self.unknown_token.expand(len(VOCAB_TYPES), 1, -1)], 1)
 
-    def agent_input(self, table: torch.Tensor, token: torch.Tensor, kind: torch.Tensor, agent_type: torch.Tensor,
-                    size: torch.Tensor) -> torch.Tensor:
-        """Input features (B, A, [T,] h) of tokens (B, A, [T]) (-1: unknown)."""
-        extra = token.dim() - kind.dim()
-        kind, agent_type, size = (t.reshape(*t.shape[:2], *([1] * extra), *t.shape[2:])
-                                  for t in (kind, agent_type, size))
+    def agent_embedding(self, agent_type: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+        """The per-agent part (B, A, h) of the input features: type embedding + Linear(length, width)."""
+        return self.type_emb(agent_type) + self.size_emb(size)
+
+    def agent_input(self, table: torch.Tensor, token: torch.Tensor, kind: torch.Tensor, agent_emb: torch.Tensor
+                    ) -> torch.Tensor:
+        """Input features (B, A, [T,] h) of tokens (B, A, [T]) (-1: unknown) of agents of vocabulary type
+        ``kind`` (B, A) with the per-agent embedding ``agent_emb`` (B, A, h)."""
+        if token.dim() > kind.dim():
+            kind, agent_emb = kind[:, :, None], agent_emb[:, :, None]
         token = torch.where(token < 0, self.num_tokens, token)
-        return table[kind.expand_as(token), token] + self.type_emb(agent_type) + self.size_emb(size)
+        return table[kind.expand_as(token), token] + agent_emb
 
     def encode_map(self, pose: torch.Tensor, points: torch.Tensor, kind: torch.Tensor, valid: torch.Tensor
                    ) -> tuple[torch.Tensor, ...]:
@@ -357,9 +364,9 @@ class SmartModel(nn.Module):
         return x, projected
 
     # ---------------------------------------------------------------- full sequence
-    def forward(self, batch: Batch, return_cache: bool = False):
+    def forward(self, batch: Batch, return_cache: bool = False, table: torch.Tensor | None = None):
         """Features (B, A, T, h) of every agent step (and, with ``return_cache``, the ``Cache`` after step T-1
-        for an incremental continuation)."""
+        for an incremental continuation). ``table``: a precomputed ``token_table()`` (inference)."""
         w, t = self.cfg.time_span, batch.token.shape[2]
 
         def window(z: torch.Tensor) -> torch.Tensor:  # (B, A, T, ...) -> (B, A, T, W, ...), w steps back
@@ -367,7 +374,8 @@ class SmartModel(nn.Module):
             return torch.stack([pad[:, :, w - 1 - k: w - 1 - k + t] for k in range(w)], 3)
 
         map_kv = self.encode_map(batch.map_pose, batch.map_points, batch.map_kind, batch.map_valid)
-        x = self.agent_input(self.token_table(), batch.token, batch.kind, batch.agent_type, batch.size)
+        agent_emb = self.agent_embedding(batch.agent_type, batch.size)
+        x = self.agent_input(self.token_table() if table is None else table, batch.token, batch.kind, agent_emb)
         relations = self._relations(batch.pose, batch.valid, window(batch.pose), window(batch.valid),
                                     batch.map_pose, batch.map_valid)
         x, projected = self._layers(x, lambda _, kv: window(kv), relations, map_kv)
@@ -375,28 +383,41 @@ class SmartModel(nn.Module):
             return x
         last = tuple(window(kv)[:, :, -1] for kv in projected)
         return x, Cache(window(batch.pose)[:, :, -1], window(batch.valid)[:, :, -1], last, batch.map_pose,
-                        batch.map_valid, map_kv, batch.kind, batch.agent_type, batch.size)
+                        batch.map_valid, map_kv, batch.kind, agent_emb)
 
     # ---------------------------------------------------------------- one incremental step
     def step(self, cache: Cache, pose: torch.Tensor, token: torch.Tensor, valid: torch.Tensor,
              table: torch.Tensor | None = None) -> tuple[torch.Tensor, Cache]:
         """Features (B, A, h) of a new token step (poses (B, A, 3), tokens (B, A), valid (B, A)) attending to
-        the cached previous steps, and the updated cache. ``table``: a precomputed ``token_table()``."""
-        w = self.cfg.time_span
+        the cached previous steps, and the updated cache. ``table``: a precomputed ``token_table()``.
+
+        The same computation as ``forward`` at one query step, arranged for latency (the rollout's cost is
+        Python and per-op overhead on tensors of ~200 rows): no time axis, and one ``relation`` call for the
+        temporal, map and agent sources, which all share the destination pose."""
+        cfg, w = self.cfg, self.cfg.time_span
+        b, a = token.shape
         table = self.token_table() if table is None else table
-        x = self.agent_input(table, token, cache.kind, cache.agent_type, cache.size)[:, :, None]
-        win_pose = torch.cat([pose[:, :, None], cache.pose[:, :, : w - 1]], 2)
+        x = self.agent_input(table, token, cache.kind, cache.agent_emb)  # (B, A, h)
+        win_pose = torch.cat([pose[:, :, None], cache.pose[:, :, : w - 1]], 2)  # (B, A, W, 3)
         win_valid = torch.cat([valid[:, :, None], cache.valid[:, :, : w - 1]], 2)
-        relations = self._relations(pose[:, :, None], valid[:, :, None], win_pose[:, :, None],
-                                    win_valid[:, :, None], cache.map_pose, cache.map_valid)
+        xy = pose[..., :2]
+        m_idx, m_mask = nearest(xy, cache.map_pose[..., :2], cache.map_valid, cfg.map_agent_neighbours,
+                                cfg.map_agent_radius)
+        a_idx, a_mask = nearest(xy, xy, valid, cfg.agent_neighbours, cfg.agent_radius)
+        rel = relation(pose[:, :, None], torch.cat([win_pose, gather(cache.map_pose, m_idx), gather(pose, a_idx)], 2))
+        back = torch.arange(w, dtype=rel.dtype).expand(b, a, w)[..., None]
+        km = m_idx.shape[-1]
+        t_rel = self.rel_temporal(torch.cat([rel[:, :, :w], back], -1))
+        m_rel, a_rel = self.rel_map_agent(rel[:, :, w: w + km]), self.rel_social(rel[:, :, w + km:])
+        here = valid[..., None]
+        t_mask, m_mask, a_mask = win_valid & here, m_mask & here, a_mask & here
         windows = []
-
-        def temporal_kv(index: int, kv: torch.Tensor) -> torch.Tensor:
-            windows.append(torch.cat([kv, cache.kv[index][:, :, : w - 1]], 2))
-            return windows[-1][:, :, None]
-
-        x, _ = self._layers(x, temporal_kv, relations, cache.map_kv)
-        return x[:, :, 0], cache._replace(pose=win_pose, valid=win_valid, kv=tuple(windows))
+        for layer, kv, map_kv in zip(self.layers, cache.kv, cache.map_kv, strict=True):
+            windows.append(torch.cat([layer.temporal.project(x)[:, :, None], kv[:, :, : w - 1]], 2))
+            x = layer.temporal(x, windows[-1], t_rel, t_mask)
+            x = layer.map(x, gather(map_kv, m_idx), m_rel, m_mask)
+            x = layer.social(x, gather(layer.social.project(x), a_idx), a_rel, a_mask)
+        return x, cache._replace(pose=win_pose, valid=win_valid, kv=tuple(windows))
 
     # ---------------------------------------------------------------- outputs
     def logits(self, features: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:

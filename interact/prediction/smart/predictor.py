@@ -62,6 +62,8 @@ class SmartPredictor:
         self.name = "smart" if conditioned else "smart-uncond"
         if threads is not None:
             torch.set_num_threads(threads)
+        with torch.inference_mode():
+            self.table = self.model.token_table()  # (3, N+1, h): embeds every token once, not per cycle
         self._map: tuple[object, MapPolylines, MapSegments] | None = None
 
     def _segments(self, scene: Scene) -> tuple[MapPolylines, MapSegments]:
@@ -91,7 +93,7 @@ class SmartPredictor:
         if self.conditioned:
             centres = anchor_centres(anchors, scene, num_tokens * shift)[:, shift::shift]  # (K, n, 3)
             targets = np.repeat(centres, samples, axis=0)
-        result = rollout(self.model, self.vocab, ctx, num_tokens, seeds, self.top_k, targets)
+        result = rollout(self.model, self.vocab, ctx, num_tokens, seeds, self.top_k, targets, table=self.table)
         cv = ConstantVelocityPredictor().predict(scene, anchors, horizon)
         agents = scene.agents
         rows = ctx.agents - 1  # log column c > 0 is scene agent c - 1; column 0 is the ego
@@ -132,10 +134,10 @@ def prediction_latency(predictor: SmartPredictor, scene: Scene, anchors: np.ndar
     n = max(1, -(-horizon // predictor.vocab.config.shift))
     steps = []
     model = predictor.model
+    table = predictor.table
     with torch.inference_mode():
-        _, cache = model(ctx.batch, return_cache=True)
+        _, cache = model(ctx.batch, return_cache=True, table=table)
         cache = cache.expand(anchors.shape[0])
-        table = model.token_table()
         pose = ctx.batch.pose[:, :, -1].expand(anchors.shape[0], -1, -1)
         token = torch.zeros(pose.shape[:2], dtype=torch.int64)
         valid = torch.ones(pose.shape[:2], dtype=torch.bool)

@@ -103,15 +103,17 @@ def sample_top_k(logits: torch.Tensor, top_k: int, generators: list[torch.Genera
 
 @torch.inference_mode()
 def rollout(model: SmartModel, vocab: MotionVocabulary, ctx: RolloutContext, num_tokens: int, seeds: list[int],
-            top_k: int = 5, ego_targets: np.ndarray | None = None, return_logits: bool = False) -> RolloutResult:
+            top_k: int = 5, ego_targets: np.ndarray | None = None, return_logits: bool = False,
+            table: torch.Tensor | None = None) -> RolloutResult:
     """Roll ``len(seeds)`` futures of ``num_tokens`` tokens. ``ego_targets`` (B, num_tokens, 3): world poses of
-    the ego box centre at the token steps (conditioned mode); None lets the model sample the ego."""
+    the ego box centre at the token steps (conditioned mode); None lets the model sample the ego. ``table``: the
+    model's ``token_table()`` if the caller keeps it (it depends on the weights only)."""
     b, shift = len(seeds), vocab.config.shift
     traj, _ = vocab.padded()
     kinds, a = ctx.kinds, len(ctx.kinds)
     generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
-    feats, cache = model(ctx.batch, return_cache=True)
-    table = model.token_table()
+    table = model.token_table() if table is None else table
+    feats, cache = model(ctx.batch, return_cache=True, table=table)
     kind_t = ctx.batch.kind.expand(b, -1)
     logits = model.logits(feats[:, :, -1], ctx.batch.kind).expand(b, -1, -1)
     valid = torch.ones(b, a, dtype=torch.bool)
