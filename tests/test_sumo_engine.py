@@ -1,6 +1,8 @@
 """The closed-loop SUMO engine: conversions, SUMO placement, a closed-loop smoke run, reactivity, determinism."""
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -271,3 +273,53 @@ def test_parked_vehicle_stays_and_sumo_overtakes_it_through_the_oncoming_lane(ro
     log = closed_loop(dataclasses.replace(run, steps=20), RecordingConstantSpeed(), expert=False)
     col = log.agents.ids.index("parked")
     assert np.ptp(log.agents.x[:, col]) == 0.0 and np.all(log.agents.speed[:, col] == 0.0)
+
+
+
+# A segfault in libsumo kills the interpreter, so these cases run in a subprocess. Each moves the ego off its lane along
+# the path of a scenario that crashed libsumo 1.28 (engine module docstring: the ego taken off the network while it
+# overhangs a lane border and still reaches back onto the previous lane), with one SUMO car on the road, and prints
+# the ego's SUMO lane after every step. "work-zone" segfaults without the fix; "lane-drop" then leaves the network
+# (the crash of its scenario also needed that run's traffic history). Case: network, the car's (route, lane,
+# position), the ego's route, its first rear-axle pose (x, y, heading), its heading change per step down to
+# -0.65 rad and its step length [m].
+_OFF_NET_CASE = """
+import sys
+import numpy as np
+from interact.core.types import VehicleParams
+from interact.sim.engine import EGO_ID, SumoEngine, VehicleSpec
+from interact.sim.network import build_network, lane_drop_highway, work_zone_road
+
+CASES = {
+    # From the right lane of "before" into the start of the zone, whose right lane is closed to SUMO's cars.
+    "work-zone": (work_zone_road(name="work_zone"), (("before", "zone", "after"), 1, 40.0), ("before", "zone", "after"),
+                  (146.36, -2.73, -0.40), -0.015, 0.6),
+    # From lane 2 of "before" across the lane drop, off the road's right edge.
+    "lane-drop": (lane_drop_highway(4, 2, 200.0, 300.0, name="lane_drop"), (("before", "after"), 3, 100.0),
+                  ("before", "after"), (193.92, -3.76, -0.29), -0.03, 0.37),
+}
+spec, (car_route, car_lane, car_pos), route, (x, y, heading), turn, step = CASES[sys.argv[1]]
+vehicle = VehicleParams()
+with SumoEngine(build_network(spec, sys.argv[2])) as engine:
+    engine.add_vehicle(VehicleSpec("car", car_route, car_lane, car_pos, 5.0))
+    engine.add_ego(route, np.array([x, y, heading, 6.0, 0.0, 0.0, 0.0]), vehicle)
+    engine.step()
+    for _ in range(30):
+        heading = max(heading + turn, -0.65)
+        x, y = x + step * np.cos(heading), y + step * np.sin(heading)
+        engine.place_ego(np.array([x, y, heading, 6.0, 0.0, 0.0, 0.0]), vehicle)
+        engine.step()
+        print(engine.traci.vehicle.getLaneID(EGO_ID), flush=True)
+"""
+
+
+@pytest.mark.parametrize("case", ["work-zone", "lane-drop"])
+def test_moving_the_ego_off_its_lane_does_not_crash_sumo(case, tmp_path):
+    proc = subprocess.run([sys.executable, "-c", _OFF_NET_CASE, case, str(tmp_path)], capture_output=True, text=True,
+                          timeout=60, check=False)
+    assert proc.returncode == 0, f"exit {proc.returncode} (-11: SUMO segfaulted)\n{proc.stdout}\n{proc.stderr}"
+    lanes = proc.stdout.split()
+    assert len(lanes) == 30
+    assert all(lanes), f"the ego left SUMO's network: {lanes}"
+    if case == "work-zone":  # SUMO has the ego in the closed lane it drives in (EGO_CLASS)
+        assert "zone_0" in lanes, lanes

@@ -21,7 +21,15 @@ SUMO facts relied on (checked against libsumo 1.28):
   it is assigned to the lane its front-bumper centre lies in, so drivers of that lane treat it as their
   leader from then on. The move takes effect in the next ``simulation.step`` and replaces SUMO's own
   movement of that vehicle for that step; SUMO infers its speed from the displacement.
-* ``moveToXY`` on a vehicle that was added but not yet inserted inserts it at that position in the next step.
+* ``moveToXY`` on a vehicle that was added but not yet inserted inserts it at that position in the next step;
+  until then no other query may be made on that vehicle (``getRoadID`` & co. segfault libsumo 1.28).
+* ``moveToXY`` maps only onto lanes that allow the vehicle's class (SUMO issue #5383) and prefers lanes of edges
+  on its route over nearer ones; with a lateral offset beyond half the lane's width plus half the vehicle's from
+  the lane it maps to, ``keepRoute=2`` takes the vehicle off the network (lane "", no driver sees it). With
+  ``--lanechange.duration`` that move segfaults libsumo 1.28 in the next step whenever the vehicle overhangs a
+  lane border beside a neighbour lane while its body still reaches back onto the previous lane (found on work-zone
+  and lane-drop networks; a vehicle wholly on one lane leaves safely). So ``place_ego`` never moves the ego off
+  the network (``EGO_NET_MARGIN``), and the planner's ego has a class that every lane allows (``EGO_CLASS``).
 * A vehicle inserted in a step (``depart`` = now) stands at its ``departPos`` (front bumper, lane coordinate)
   with its ``departSpeed`` after that step; it has not moved yet.
 * ``--collision.action none`` keeps colliding vehicles in the simulation (the metrics detect collisions from
@@ -70,6 +78,16 @@ EGO_ID = "ego"
 
 MOVE_TO_XY_FREE = 2
 """``keepRoute`` of ``moveToXY``: exact position, any edge (see the module docstring)."""
+
+EGO_CLASS = "custom1"
+"""SUMO vehicle class of the planner's ego. The networks close lanes to ``network.CAR_CLASS`` only (SUMO's traffic;
+the cones of a work zone are scene objects), so SUMO maps the ego onto the lane it really is in, also a closed one;
+as a passenger car it would be put on the open neighbour lane with an offset that takes it off the network
+(module docstring). The expert run's ego keeps SUMO's class: SUMO's driver must respect the closures."""
+
+EGO_NET_MARGIN = 0.2
+"""Smallest overlap [m] of the ego with its SUMO lane that ``place_ego`` keeps (module docstring: leaving the
+network can crash SUMO); it absorbs the lane's curvature over one step."""
 
 PLAN_LOG_POSES = 41
 """Poses of each step's planned trajectory kept in ``RunLog.plan_xy``: t = 0 and the 4 s planning horizon."""
@@ -288,15 +306,37 @@ class SumoEngine:
         self._sumo.vehicle.add(EGO_ID, "route_ego", typeID=vtype.id, depart="now",
                                departSpeed=repr(float(state[StateIndex.SPEED])))
         if external:
+            self._sumo.vehicletype.setVehicleClass(vtype.id, EGO_CLASS)
             # No own lane changes: between moves SUMO must not re-plan the ego's lane.
             self._sumo.vehicle.setLaneChangeMode(EGO_ID, 0)
         self.place_ego(state, params)
 
     def place_ego(self, state: np.ndarray, params: VehicleParams) -> None:
-        """Put the ego at rear-axle ``state`` (7,) in the next step (``moveToXY`` with ``MOVE_TO_XY_FREE``)."""
+        """Put the ego at rear-axle ``state`` (7,) in the next step (``moveToXY`` with ``MOVE_TO_XY_FREE``); where
+        that would take it off SUMO's network, as far out as its lane keeps it (``_on_net``)."""
         heading = float(state[StateIndex.HEADING])
         x, y = front_from_rear_axle(float(state[StateIndex.X]), float(state[StateIndex.Y]), heading, params)
+        x, y = self._on_net(x, y, params.width)
         self._sumo.vehicle.moveToXY(EGO_ID, "", -1, x, y, float(sumo_angle_from_heading(heading)), MOVE_TO_XY_FREE)
+
+    def _on_net(self, x: float, y: float, width: float) -> tuple[float, float]:
+        """Front bumper (x, y) [m], moved sideways towards the ego's current SUMO lane where its lateral offset from
+        that lane would leave the ego (``width`` [m]) less than ``EGO_NET_MARGIN`` of overlap with it: SUMO keeps
+        the ego on the net (module docstring), beside the road where the planner drives off it. The offset is
+        extrapolated along the lane's direction at the ego; unchanged while the ego is on no lane (not inserted)."""
+        veh = self._sumo.vehicle
+        if EGO_ID not in veh.getIDList():
+            return x, y
+        lane = veh.getLaneID(EGO_ID)
+        if not lane:
+            return x, y
+        qx, qy = veh.getPosition(EGO_ID)
+        heading = math.radians(90.0 - self._sumo.lane.getAngle(lane, veh.getLanePosition(EGO_ID)))
+        nx, ny = -math.sin(heading), math.cos(heading)  # left normal: SUMO's lateral offset is positive to the left
+        lateral = veh.getLateralLanePosition(EGO_ID) + (x - qx) * nx + (y - qy) * ny
+        limit = 0.5 * (self._sumo.lane.getWidth(lane) + width) - EGO_NET_MARGIN
+        excess = lateral - float(np.clip(lateral, -limit, limit))
+        return x - excess * nx, y - excess * ny
 
     def step(self) -> AgentBoxes:
         """Advance SUMO by DT; the boxes of all vehicles but the ego after the step."""
