@@ -175,6 +175,27 @@ def test_missing_file_names_the_file(tmp_path):
         load_checkpoint(tmp_path / "nothere.pt")
 
 
+def test_cli_names_a_missing_checkpoint_and_exits_2(tmp_path, monkeypatch, capsys):
+    from interact.cli import main
+
+    missing = tmp_path / "checkpoints" / "smart.pt"
+    monkeypatch.setitem(PREDICTORS, "smart", lambda: SmartPredictor(missing))
+    assert main(["latency", "--predictor", "smart", "--repeat", "1", "--json"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("error:") == 1 and f"{missing}: file not found" in err
+
+
+def test_latency_json_reports_the_learned_prediction_per_token(checkpoint, monkeypatch, capsys):
+    from interact.cli import main
+
+    monkeypatch.setitem(PREDICTORS, "smart", lambda: SmartPredictor(checkpoint))
+    assert main(["latency", "--predictor", "smart", "--repeat", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert {"prediction_ms", "pdm_closed_ms", "prediction_ms_per_token", "prediction_step_ms",
+            "crowded_prediction_ms_per_token", "crowded_prediction_step_ms"} <= set(out)
+    assert out["prediction_num_anchors"] == 5 and out["crowded_prediction_num_agents"] >= 40
+
+
 def test_missing_hash_file(fresh):
     Path(f"{fresh}.sha256").unlink()
     with pytest.raises(CheckpointError, match="missing hash file"):

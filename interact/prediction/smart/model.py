@@ -238,8 +238,8 @@ class Block(nn.Module):
         n, scale = q.shape[0], 1.0 / math.sqrt(d)
         kv = kv.reshape(n, -1, 2, hd, d)
         r = rel.reshape(n, kv.shape[1], r_dim)
-        # The relation terms are batched products over the S sources, (n, S, R) @ (n, R, heads), and the
-        # scale folds into the same call: few, larger ops (the rollout's cost is per-op overhead).
+        # The relation terms as batched products over the S sources, (n, S, R) @ (n, R, heads), with the scale
+        # folded into the same call: about a third of the time of broadcast products and sums on a CPU.
         score = torch.baddbmm((q[:, None, :h].reshape(n, 1, hd, d) * kv[:, :, 0]).sum(-1), r,
                               q[:, h:].reshape(n, hd, r_dim).transpose(1, 2), beta=scale, alpha=scale)
         off = ~mask.reshape(n, -1, 1)
@@ -391,9 +391,8 @@ class SmartModel(nn.Module):
         """Features (B, A, h) of a new token step (poses (B, A, 3), tokens (B, A), valid (B, A)) attending to
         the cached previous steps, and the updated cache. ``table``: a precomputed ``token_table()``.
 
-        The same computation as ``forward`` at one query step, arranged for latency (the rollout's cost is
-        Python and per-op overhead on tensors of ~200 rows): no time axis, and one ``relation`` call for the
-        temporal, map and agent sources, which all share the destination pose."""
+        The same computation as ``forward`` at one query step, arranged for inference: no time axis, and one
+        ``relation`` call for the temporal, map and agent sources, which all share the destination pose."""
         cfg, w = self.cfg, self.cfg.time_span
         b, a = token.shape
         table = self.token_table() if table is None else table
@@ -422,7 +421,7 @@ class SmartModel(nn.Module):
     # ---------------------------------------------------------------- outputs
     def logits(self, features: torch.Tensor, kind: torch.Tensor) -> torch.Tensor:
         """Next-token logits (..., N) of features (..., h) of agents of vocabulary type ``kind`` (...)."""
-        return self.head(features).masked_fill(~self.vocab_mask[kind], NEG)
+        return self.head(features).masked_fill_(~self.vocab_mask[kind], NEG)  # in place: (..., N) is large
 
 
 def next_token_loss(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, smoothing: float = 0.1

@@ -11,7 +11,9 @@ get the constant-velocity forecast, with its validity (agents invalid now stay i
 
 from __future__ import annotations
 
+import ctypes
 import os
+import platform
 import time
 from pathlib import Path
 
@@ -33,6 +35,20 @@ DEFAULT_CHECKPOINT = Path(__file__).with_name("checkpoints") / "smart.pt"
 """Where the trained checkpoint ships (with ``smart.pt.sha256`` and the model card ``smart.pt.json``)."""
 
 
+def keep_freed_memory(mmap_threshold: int = 16 << 20, trim_threshold: int = 256 << 20) -> bool:
+    """Keep large freed blocks in the process heap (glibc ``mallopt``; False where the C library is not glibc).
+    By default glibc serves blocks over ~128 KiB with fresh ``mmap`` pages and returns freed heap tops to the OS,
+    so every rollout step of ~40 agents (tensors of 0.2-2 MB) pays ~700-1700 page faults, 20-25% of the step; with
+    ``mmap_threshold`` / ``trim_threshold`` [bytes] raised the blocks are reused. Process-wide; the cost is up
+    to ``trim_threshold`` of freed memory kept."""
+    if platform.system() != "Linux" or platform.libc_ver()[0] != "glibc":
+        return False
+    libc = ctypes.CDLL("libc.so.6")
+    m_trim_threshold, m_mmap_threshold = -1, -3  # <malloc.h>
+    mmap_set = libc.mallopt(m_mmap_threshold, mmap_threshold)
+    return bool(mmap_set and libc.mallopt(m_trim_threshold, trim_threshold))
+
+
 def anchor_centres(anchors: np.ndarray, scene: Scene, steps: int) -> np.ndarray:
     """Box-centre poses (K, steps+1, 3) of rear-axle anchor states (K, T+1, 7) at DT, continued past T at the
     final speed and heading."""
@@ -52,7 +68,8 @@ class SmartPredictor:
     """The SMART-style predictor. ``conditioned``: the ego follows each anchor (name ``smart``); otherwise the
     model samples the ego too (``smart-uncond``). ``top_k`` tokens are sampled from (SMART 5); ``samples``
     futures per anchor in ``predict_samples``. ``threads``: torch CPU threads set at construction (1: the
-    per-step ops are small, a second OpenMP thread only adds synchronisation; None leaves torch's setting)."""
+    per-step ops are small, a second OpenMP thread only adds synchronisation; None leaves torch's setting).
+    Construction also calls ``keep_freed_memory`` (process-wide)."""
 
     def __init__(self, checkpoint: str | os.PathLike = DEFAULT_CHECKPOINT, conditioned: bool = True, top_k: int = 5,
                  samples: int = 1, threads: int | None = 1, windows: WindowConfig | None = None):
@@ -62,6 +79,7 @@ class SmartPredictor:
         self.name = "smart" if conditioned else "smart-uncond"
         if threads is not None:
             torch.set_num_threads(threads)
+        keep_freed_memory()
         with torch.inference_mode():
             self.table = self.model.token_table()  # (3, N+1, h): embeds every token once, not per cycle
         self._map: tuple[object, MapPolylines, MapSegments] | None = None
