@@ -34,8 +34,8 @@ from tqdm import tqdm
 
 from interact.core.dynamics import center_xy, trajectory_from_states
 from interact.core.timing import DT
-from interact.core.types import AgentType, Scene
-from interact.planning.interact_planner import InteractConfig, InteractPlanner, extend_plan
+from interact.core.types import AgentType, Scene, Trajectory
+from interact.planning.interact_planner import InteractConfig, InteractPlanner, extend_plan, straight_on_path
 from interact.planning.result import PlanResult
 from interact.prediction.smart.data import TrafficLog, map_polylines
 from interact.sim.engine import EgoDriver, closed_loop, expert_log
@@ -106,36 +106,32 @@ class AnchorFollower:
         self._planner = InteractPlanner(InteractConfig(use_refinement=False, seed=seed))
         self._rng = np.random.default_rng(seed)
         self._every = replan_every
-        self._plan: tuple[int, np.ndarray, np.ndarray] | None = None  # (start step, states, controls)
+        self._plan: tuple[int, np.ndarray] | None = None  # (start step, states (S+1, 7) of the followed plan)
 
     def plan(self, scene: Scene) -> PlanResult:
+        cfg = self._planner.config
         if self._plan is None or scene.timestep - self._plan[0] >= self._every:
             result = self._planner.plan(scene)
             if result.fell_back or len(result.anchors) == 0:
-                self._plan = (scene.timestep, _states_of(result), np.asarray(result.trajectory.controls))
+                self._plan = (scene.timestep, _states_of(result.trajectory))
                 return result
             k = int(self._rng.integers(len(result.anchors)))
             states = result.anchors[k]
-            path = _straight_continuation(states[:, :2])
-            cfg = self._planner.config
-            trajectory = extend_plan(states, _controls(states), path, cfg.output_steps + self._every,
-                                     scene.vehicle, cfg.lqr)
-            self._plan = (scene.timestep, _states_of_trajectory(trajectory), trajectory.controls)
-        start, states, controls = self._plan
+            trajectory = extend_plan(states, _controls(states), straight_on_path(states, 200.0),
+                                     cfg.output_steps + self._every, scene.vehicle, cfg.lqr)
+            self._plan = (scene.timestep, _states_of(trajectory))
+        start, states = self._plan
         offset = scene.timestep - start
-        steps = self._planner.config.output_steps
+        steps = cfg.output_steps
         tail = states[offset:offset + steps + 1]
         if len(tail) < steps + 1:  # past the stored plan (a fallback plan is only 8 s): hold its last state
             tail = np.concatenate([tail, np.repeat(tail[-1:], steps + 1 - len(tail), axis=0)])
-        trajectory = trajectory_from_states(tail)
-        return PlanResult(trajectory, 0, tail[None, :41], tail[None, :41], None, {}, {})
+        plan = tail[None, :cfg.anchors.horizon + 1]
+        return PlanResult(trajectory_from_states(tail), 0, plan, plan, None, {}, {})
 
 
-def _states_of(result: PlanResult) -> np.ndarray:
-    return _states_of_trajectory(result.trajectory)
-
-
-def _states_of_trajectory(trajectory) -> np.ndarray:
+def _states_of(trajectory: Trajectory) -> np.ndarray:
+    """Rear-axle states (T+1, 7) of a trajectory (steering and yaw rate 0: a trajectory does not carry them)."""
     states = np.zeros((len(trajectory.poses), 7))
     states[:, :3], states[:, 3], states[:, 4] = trajectory.poses, trajectory.speed, trajectory.acceleration
     return states
@@ -144,15 +140,6 @@ def _states_of_trajectory(trajectory) -> np.ndarray:
 def _controls(states: np.ndarray) -> np.ndarray:
     """Acceleration and steering rate (T, 2) from consecutive states (T+1, 7)."""
     return np.stack([np.diff(states[:, 3]), np.diff(states[:, 5])], axis=-1) / DT
-
-
-def _straight_continuation(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A path polyline (xy, s): the anchor's positions, then 200 m straight on along its last heading."""
-    d = xy[-1] - xy[-2] if np.hypot(*(xy[-1] - xy[-2])) > 1e-6 else np.array([1.0, 0.0])
-    path = np.concatenate([xy, xy[-1] + 200.0 * d[None] / np.hypot(*d)])
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
-    keep = np.concatenate([[True], np.diff(s) > 1e-6])
-    return path[keep], s[keep]
 
 
 def _traffic_from_runlog(log: RunLog, polylines) -> TrafficLog:

@@ -23,6 +23,7 @@ Reported per predictor, over agents within ``radius`` of the ego that are valid 
 from __future__ import annotations
 
 import json
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +36,9 @@ from interact.core.timing import DT
 from interact.core.types import Agents, EgoState, Route, Scene, VehicleParams
 from interact.prediction.base import Predictor
 from interact.prediction.smart.data import TrafficLog
+from interact.sim.network import build_network
+from interact.sim.scenarios import scenario_spec
+from interact.sim.sumo_map import road_map_from_net
 
 HISTORY = 21
 """History columns of a scene (2 s at DT plus the current step), as in closed loop."""
@@ -198,10 +202,6 @@ def evaluate(predictor: Predictor, items: list[Situation], samples: int = 6, see
 
 def road_for(log: TrafficLog, cache: dict, work_dir: str | Path) -> RoadMap:
     """The RoadMap of a datagen log's scenario (its SUMO network rebuilt from the spec; cached per network)."""
-    from interact.sim.network import build_network
-    from interact.sim.scenarios import scenario_spec
-    from interact.sim.sumo_map import road_map_from_net
-
     spec = scenario_spec(log.metadata["suite_id"])
     key = spec.network.name
     if key not in cache:
@@ -211,8 +211,6 @@ def road_for(log: TrafficLog, cache: dict, work_dir: str | Path) -> RoadMap:
 
 def load_situations(data_dir: str | Path, max_logs: int | None = None, stride: int = 20) -> list[Situation]:
     """Situations of the validation shards of a datagen folder (sorted by name, the first ``max_logs``)."""
-    import tempfile
-
     files = sorted((Path(data_dir) / "validation").glob("*.npz"))[:max_logs]
     if not files:
         raise FileNotFoundError(f"no validation shards in {Path(data_dir) / 'validation'} (run interact datagen)")

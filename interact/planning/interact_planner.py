@@ -189,14 +189,20 @@ def hold_course_anchors(state0: np.ndarray, config: AnchorConfig, vehicle: Vehic
     n, horizon = config.num_anchors, config.horizon
     controls = np.zeros((n, horizon, 2))
     states = rollout(state0, controls, vehicle)
-    xy = states[0, :, :2]
-    ahead = xy[-1] + 100.0 * np.array([np.cos(states[0, -1, 2]), np.sin(states[0, -1, 2])])
+    path = straight_on_path(states[0], 100.0)
+    return AnchorSet(states, controls, states[..., :3].copy(), (path,) * n,
+                     ("hold-course",) * n, np.zeros(n), np.arange(n))
+
+
+def straight_on_path(states: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """A path polyline (xy (P, 2), s (P,)) [m]: the positions of ``states`` (T+1, 7), then ``length`` m straight on
+    along the last heading; repeated points (a standing ego) are dropped so that s is strictly increasing."""
+    xy = states[:, :2]
+    ahead = xy[-1] + length * np.array([np.cos(states[-1, 2]), np.sin(states[-1, 2])])
     path_xy = np.concatenate([xy, ahead[None]], axis=0)
     path_s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path_xy, axis=0).T))])
     keep = np.unique(path_s, return_index=True)[1]
-    path = (path_xy[keep], path_s[keep])
-    return AnchorSet(states, controls, states[..., :3].copy(), (path,) * n,
-                     ("hold-course",) * n, np.zeros(n), np.arange(n))
+    return path_xy[keep], path_s[keep]
 
 
 def extend_plan(states: np.ndarray, controls: np.ndarray, path: tuple[np.ndarray, np.ndarray], steps: int,
