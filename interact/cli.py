@@ -212,11 +212,16 @@ def _cmd_latency(args) -> int:
         if f"{key}_ms" in out:
             print(f"  {key:<11} median {out[key + '_ms']:7.1f} ms   p95 {out[key + '_p95_ms']:7.1f} ms")
     print(f"  pdm-closed  median {out['pdm_closed_ms']:7.1f} ms   p95 {out['pdm_closed_p95_ms']:7.1f} ms")
+    print(f"  crowded scene ({out['crowded_num_agents']} agents): {args.planner} median "
+          f"{out['crowded_total_ms']:.1f} ms (p95 {out['crowded_total_p95_ms']:.1f}), pdm-closed "
+          f"{out['crowded_pdm_closed_ms']:.1f} ms")
     for prefix in ("", "crowded_"):
         if f"{prefix}prediction_ms_per_token" in out:
             print(f"  learned prediction, {out[prefix + 'prediction_num_anchors']} anchors x "
                   f"{out[prefix + 'prediction_num_agents']} agents: {out[prefix + 'prediction_ms_per_token']:.2f} ms "
-                  f"per token (model step {out[prefix + 'prediction_step_ms']:.2f} ms)")
+                  f"per token step (with model step {out[prefix + 'prediction_step_ms']:.2f} ms), prefill "
+                  f"{out[prefix + 'prediction_prefill_ms']:.1f} ms, whole call "
+                  f"{out[prefix + 'prediction_call_ms']:.1f} ms")
     print(f"  ratio {args.planner} / pdm-closed (wall medians): {out['ratio_to_pdm_closed']:.2f}")
     return 0
 

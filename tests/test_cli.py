@@ -49,6 +49,8 @@ def test_latency_json_keys(capsys):
                 "ratio_to_pdm_closed"):
         assert out[key] > 0
     assert out["num_agents"] == 30 and out["fallbacks"] == 0
+    # The same cycle on the crowded scene: 40 agents in range, the cycle budget's case.
+    assert out["crowded_num_agents"] == 45 and out["crowded_total_ms"] > 0 and out["crowded_pdm_closed_ms"] > 0
 
 
 @pytest.mark.slow

@@ -150,3 +150,29 @@ def test_stay_in_lane_anchor_keeps_speed_and_heading():
     anchor = stay_in_lane(future)
     step = np.hypot(*np.diff(anchor[:, :2], axis=0).T)
     assert np.allclose(step, 1.0) and np.allclose(anchor[:, 2], 0.3)
+
+
+def test_log_from_scene_backfills_an_agent_first_seen_now_at_constant_velocity():
+    """An agent observed only at the current step gets ``min_history`` earlier steps from its current velocity
+    (so the model sees its speed in a token); observed steps and other agents are left as they are."""
+    from dataclasses import replace
+
+    scene = load_reference_scene()
+    a = scene.agents
+    valid = a.valid.copy()
+    valid[0, :-1] = False
+    valid[1, :-3] = False  # seen for the last 3 steps
+    vx, vy = a.vx.copy(), a.vy.copy()
+    vx[0, -1], vy[0, -1] = 4.0, -1.0
+    scene = replace(scene, agents=replace(a, valid=valid, vx=vx, vy=vy))
+    plain, filled = log_from_scene(scene), log_from_scene(scene, min_history=5)
+    assert (plain.valid[:-1, 1] == False).all()  # noqa: E712 -- column 1 is agent 0
+    back = np.arange(1, 6)[::-1]  # steps before now, oldest first
+    assert filled.valid[-6:, 1].all() and not filled.valid[:-6, 1].any()
+    np.testing.assert_allclose(filled.x[-6:-1, 1], a.x[0, -1] - 0.4 * back)
+    np.testing.assert_allclose(filled.y[-6:-1, 1], a.y[0, -1] + 0.1 * back)
+    np.testing.assert_allclose(filled.heading[-6:-1, 1], a.heading[0, -1])
+    assert filled.valid[-6:, 2].all() and np.allclose(filled.x[-3:, 2], a.x[1, -3:])  # observed steps kept
+    others = np.arange(filled.num_agents) > 2
+    assert (filled.valid[:, others] == plain.valid[:, others]).all()
+    assert np.allclose(filled.x[:, others], plain.x[:, others])

@@ -8,7 +8,7 @@ import pytest
 import torch
 from smart_fixtures import TINY_MODEL, synthetic_vocabulary, tiny_model
 
-from interact.prediction.smart.model import NEG, Batch, Block, ModelConfig, next_token_loss
+from interact.prediction.smart.model import NEG, Batch, Block, ModelConfig, nearest, next_token_loss
 
 
 @pytest.fixture(scope="module")
@@ -109,28 +109,71 @@ def test_loss_is_smoothed_cross_entropy_and_backpropagates():
     torch.testing.assert_close(plain, torch.nn.functional.cross_entropy(logits, target[sel]))
 
 
-@torch.no_grad()
-def test_block_attention_equals_the_per_pair_formula():
-    """``Block``'s batched products give the docstring's per-pair attention: score_s = (q . k_s + (W_kr^T q) .
-    r_s) / sqrt(d), masked softmax, y = sum_s p_s v_s + W_vr sum_s p_s r_s; no source -> zero output."""
+@pytest.mark.parametrize("feed_forward", [True, False])
+def test_block_attention_equals_the_per_pair_formula(feed_forward):
+    """``Block`` gives the docstring's per-pair attention: score_s = (q . k_s + (W_kr^T q) . r_s) / sqrt(d),
+    masked softmax, y = sum_s p_s v_s + W_vr sum_s p_s r_s, then the feed-forward block if it has one; no
+    source -> zero attention output. Both paths: torch ops (autograd on) and the compiled kernel (off), with
+    the sources per destination or as rows picked by indices."""
     torch.manual_seed(0)
     cfg = ModelConfig(dropout=0.0)
-    block = Block(cfg).double().eval()
+    block = Block(cfg, feed_forward).double().eval()
     n, s, h, hd, r_dim = 7, 5, cfg.hidden, cfg.heads, cfg.rel_dim
     d = h // hd
     x, kv = torch.randn(n, h, dtype=torch.float64), torch.randn(n, s, 2 * h, dtype=torch.float64)
     rel = torch.randn(n, s, r_dim, dtype=torch.float64)
     mask = torch.rand(n, s) > 0.3
     mask[0] = False  # a destination without sources
-    q = block.q(block.ln_q(x))
-    qk, qr = q[:, :h].reshape(n, hd, d), q[:, h:].reshape(n, hd, r_dim)
-    k, v = kv[..., :h].reshape(n, s, hd, d), kv[..., h:].reshape(n, s, hd, d)
-    score = (torch.einsum("nhd,nshd->nsh", qk, k) + torch.einsum("nhr,nsr->nsh", qr, rel)) / math.sqrt(d)
-    p = torch.softmax(score.masked_fill(~mask[..., None], NEG), dim=1) * mask[..., None]
-    y = (torch.einsum("nsh,nshd->nhd", p, v).reshape(n, h)
-         + block.rel_v(torch.einsum("nsh,nsr->nhr", p, rel).reshape(n, -1)))
-    expected = x + block.out(y)
-    expected = expected + block.ff(block.ln_ff(expected))
-    torch.testing.assert_close(block(x, kv, rel, mask), expected, rtol=0, atol=1e-12)
-    no_source = x[:1] + block.out(torch.zeros(1, h, dtype=torch.float64))
-    torch.testing.assert_close(expected[:1], no_source + block.ff(block.ln_ff(no_source)), rtol=0, atol=1e-12)
+    with torch.no_grad():
+        q = block.q(block.ln_q(x))
+        qk, qr = q[:, :h].reshape(n, hd, d), q[:, h:].reshape(n, hd, r_dim)
+        k, v = kv[..., :h].reshape(n, s, hd, d), kv[..., h:].reshape(n, s, hd, d)
+        score = (torch.einsum("nhd,nshd->nsh", qk, k) + torch.einsum("nhr,nsr->nsh", qr, rel)) / math.sqrt(d)
+        p = torch.softmax(score.masked_fill(~mask[..., None], NEG), dim=1) * mask[..., None]
+        y = (torch.einsum("nsh,nshd->nhd", p, v).reshape(n, h)
+             + block.rel_v(torch.einsum("nsh,nsr->nhr", p, rel).reshape(n, -1)))
+        expected = x + block.out(y)
+        no_source = x[:1] + block.out(torch.zeros(1, h, dtype=torch.float64))
+        if feed_forward:
+            expected, no_source = expected + block.ff(expected), no_source + block.ff(no_source)
+        torch.testing.assert_close(expected[:1], no_source, rtol=0, atol=1e-12)
+    rows = torch.randn(11, 2 * h, dtype=torch.float64)
+    idx = torch.randint(0, 11, (n, s))
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            torch.testing.assert_close(block(x, kv, None, rel, mask), expected, rtol=0, atol=1e-12)
+            torch.testing.assert_close(block(x, rows, idx, rel, mask), block(x, rows[idx], None, rel, mask),
+                                       rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("sources", [3, 40])
+def test_nearest_kernel_equals_distance_matrix_and_topk(sources):
+    """The compiled k-nearest search picks the same sources in the same order as cdist + topk (random
+    positions, no ties), with a per-row or a shared (batch 1) source table; slots past the valid sources are
+    masked."""
+    g = torch.Generator().manual_seed(3)
+    dst, src = torch.rand(2, 9, 2, generator=g) * 60, torch.rand(2, sources, 2, generator=g) * 60
+    valid = torch.rand(2, sources, generator=g) > 0.3
+    for table, ok in ((src, valid), (src[:1], valid[:1])):
+        idx, within = nearest(dst, table, ok, 6, 25.0)
+        dist = torch.cdist(dst, table.expand(2, -1, -1)).masked_fill(~ok[:, None], math.inf)
+        d, ref = torch.topk(dist, min(6, sources), dim=-1, largest=False, sorted=True)
+        torch.testing.assert_close(within, d <= 25.0)
+        torch.testing.assert_close(idx[d.isfinite()], ref[d.isfinite()])
+        assert ((idx >= 0) & (idx < sources)).all()
+
+
+def test_top_k_sampling_kernel_equals_topk_and_gumbel_max():
+    """``rollout.sample_top_k`` (compiled) draws the token of torch's ``topk`` + Gumbel-max with the same
+    uniforms, never outside the top k, and the same tokens for the same generator seeds."""
+    from interact.prediction.smart.rollout import sample_top_k
+
+    g = torch.Generator().manual_seed(5)
+    logits = torch.randn(3, 7, 50, generator=g)
+    tokens = sample_top_k(logits, 5, [torch.Generator().manual_seed(s) for s in range(3)])
+    u = torch.stack([torch.rand((7, 5), generator=torch.Generator().manual_seed(s)) for s in range(3)])
+    values, index = logits.topk(5, dim=-1)
+    expected = index.gather(-1, (values - torch.log(-torch.log(u.clamp(1e-12, 1 - 1e-7)))).argmax(-1, keepdim=True))
+    assert (torch.from_numpy(tokens) == expected[..., 0]).all()
+    again = sample_top_k(logits, 5, [torch.Generator().manual_seed(s) for s in range(3)])
+    assert (tokens == again).all()

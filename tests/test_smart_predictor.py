@@ -125,6 +125,7 @@ def test_incremental_rollout_equals_full_recomputation(checkpoint, scene):
     model, ctx = pred_.model, pred_.context(scene)
     n = 6
     res = rollout(model, pred_.vocab, ctx, n, [5, 6], 5, None, return_logits=True)
+    assert res.prefill_ms > 0 and len(res.token_ms) == n and min(res.token_ms) > 0  # what `latency` reports
     hist = ctx.batch
     s = hist.token.shape[2]
     future = torch.as_tensor(res.poses[:, :, 5::5] - ctx.origin, dtype=torch.float32)  # (B, A, n, 3)
@@ -192,8 +193,13 @@ def test_latency_json_reports_the_learned_prediction_per_token(checkpoint, monke
     assert main(["latency", "--predictor", "smart", "--repeat", "1", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert {"prediction_ms", "pdm_closed_ms", "prediction_ms_per_token", "prediction_step_ms",
-            "crowded_prediction_ms_per_token", "crowded_prediction_step_ms"} <= set(out)
-    assert out["prediction_num_anchors"] == 5 and out["crowded_prediction_num_agents"] >= 40
+            "prediction_prefill_ms", "prediction_call_ms", "crowded_prediction_ms_per_token",
+            "crowded_prediction_step_ms"} <= set(out)
+    assert out["prediction_num_anchors"] == 5 and out["crowded_prediction_num_agents"] == 40
+    # The whole call holds its prefill and its 10 token steps.
+    for prefix in ("", "crowded_"):
+        parts = out[f"{prefix}prediction_prefill_ms"] + 10 * out[f"{prefix}prediction_ms_per_token"]
+        assert out[f"{prefix}prediction_num_agents"] > 0 and parts < out[f"{prefix}prediction_call_ms"]
 
 
 def test_missing_hash_file(fresh):

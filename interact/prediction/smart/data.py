@@ -205,13 +205,24 @@ class TrafficLog:
                           metadata=meta.get("metadata", {}), dt=float(meta["dt"]))
 
 
-def log_from_scene(scene: Scene, polylines: MapPolylines | None = None) -> TrafficLog:
+def log_from_scene(scene: Scene, polylines: MapPolylines | None = None, min_history: int = 0) -> TrafficLog:
     """The scene's history as a ``TrafficLog`` (H steps): the ego in column 0 (its box centre and heading at
     every history step are reconstructed backwards from the current state at constant speed and heading,
-    the scene holds no ego history), then ``scene.agents`` in their order. ``polylines`` defaults to
+    the scene holds no ego history), then ``scene.agents`` in their order. An agent valid now but observed for
+    at only some of the ``min_history`` steps before now gets the others the same way, from its current velocity
+    (the predictor passes one token's length: without a past token the model cannot see an agent's speed, and
+    a car first seen parked was rolled like one entering at traffic speed). ``polylines`` defaults to
     ``map_polylines(scene.map)`` (pass a cached one: it depends only on the map)."""
     agents = scene.agents
     h = agents.history_len
+    x, y, heading, valid = agents.x.copy(), agents.y.copy(), agents.heading.copy(), agents.valid.copy()
+    for t in range(max(h - 1 - min_history, 0), h - 1):  # the steps to fill, t < now
+        steps_back = h - 1 - t
+        fill = valid[:, -1] & ~valid[:, t]
+        x[fill, t] = agents.x[fill, -1] - steps_back * DT * agents.vx[fill, -1]
+        y[fill, t] = agents.y[fill, -1] - steps_back * DT * agents.vy[fill, -1]
+        heading[fill, t] = agents.heading[fill, -1]
+        valid[fill, t] = True
     ego, params = scene.ego, scene.vehicle
     back = (np.arange(h) - (h - 1)) * DT  # (H,) seconds relative to now, <= 0
     rear = np.array([ego.x, ego.y]) + back[:, None] * ego.speed * np.array([np.cos(ego.heading), np.sin(ego.heading)])
@@ -224,9 +235,9 @@ def log_from_scene(scene: Scene, polylines: MapPolylines | None = None) -> Traff
         return np.concatenate([np.asarray(ego_value, dtype=np.float64)[:, None], agent_values.T], axis=1)
 
     return TrafficLog(
-        col(centre[:, 0], agents.x), col(centre[:, 1], agents.y), col(np.full(h, ego.heading), agents.heading),
+        col(centre[:, 0], x), col(centre[:, 1], y), col(np.full(h, ego.heading), heading),
         col(np.full(h, vel[0]), agents.vx), col(np.full(h, vel[1]), agents.vy),
-        np.concatenate([np.ones((h, 1), bool), agents.valid.T], axis=1),
+        np.concatenate([np.ones((h, 1), bool), valid.T], axis=1),
         np.concatenate([[int(AgentType.VEHICLE)], agents.types]).astype(np.int8),
         np.concatenate([[params.length], agents.length]), np.concatenate([[params.width], agents.width]),
         map_polylines(scene.map) if polylines is None else polylines, ego=0, scenario_id=str(scene.timestep),

@@ -14,19 +14,21 @@ Network (pre-LayerNorm transformer blocks with dense, padded, masked attention o
   ``map_radius``;
 * ``agent_layers`` x [temporal attention over the agent's own last W steps (causal: w = 0..W-1 steps back),
   map -> agent attention (``map_agent_neighbours`` nearest segments within ``map_agent_radius``),
-  agent <-> agent attention at the same step (``agent_neighbours`` nearest within ``agent_radius``)];
+  agent <-> agent attention at the same step (``agent_neighbours`` nearest within ``agent_radius``),
+  then one feed-forward block];
 * next-token head MLP -> N logits, entries past the agent type's vocabulary masked.
 
 Every relation between a destination (agent or segment) at pose (p_d, theta_d) and a source at (p_s, theta_s)
-enters as an embedding r (Fourier features + MLP) of ``[|p_s - p_d| / 10 m, cos, sin of the bearing of
-R(-theta_d)(p_s - p_d), cos, sin of theta_s - theta_d]`` (+ steps back for the temporal relation), added to the
-keys and values: k = W_k x_s + W_kr r, v = W_v x_s + W_vr r. All features are relative to the destination's
-frame, so the logits are invariant to a global rotation and translation of the scene; no absolute coordinate
-enters the network.
+enters as an embedding r (Fourier features + one MLP with a per-kind offset, ``Relation``) of ``[|p_s - p_d| /
+10 m, cos, sin of the bearing of R(-theta_d)(p_s - p_d), cos, sin of theta_s - theta_d, steps back (temporal
+sources, else 0)]``, added to the keys and values: k = W_k x_s + W_kr r, v = W_v x_s + W_vr r. All features
+are relative to the destination's frame, so the logits are invariant to a global rotation and translation of
+the scene; no absolute coordinate enters the network.
 
 ``forward`` runs a whole sequence (training, history prefill); ``step`` runs one new token step against a
 ``Cache`` of the previous W steps' keys and values per layer (plus the map's, encoded once), which gives the
-same features as ``forward`` on the full sequence.
+same features as ``forward`` on the full sequence. Without autograd on the CPU (rollouts) the attention and
+the neighbour search run as compiled kernels (``kernels.py``), with the same arithmetic.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from interact.prediction.smart.kernels import attention, knn
 from interact.prediction.smart.tokenizer import VOCAB_TYPES, TokenizerConfig, box_corners
 
 NEG = -1e9
@@ -47,26 +50,31 @@ NEG = -1e9
 @dataclass(frozen=True)
 class ModelConfig:
     """Model sizes. SMART-tiny (7 M) has hidden 128, 6 agent / 3 map layers; CAT-K's SMART-nano (1.2 M)
-    hidden 64, 4 heads, 4 agent / 2 map layers. Our defaults are nano with 2 agent layers and few neighbours
-    (0.58 M parameters with a 1024-token vehicle vocabulary), sized by measurement: on this 2-core CPU a token
-    step for 5 anchors x 41 agents costs ~1 ms per attention block (small ops over ~200 rows; the hidden width
-    barely matters) plus ~2 ms of relation embeddings: 3 layers measured 12-13 ms per step, 2 layers 8 ms."""
+    hidden 64, 4 heads, 4 agent / 2 map layers. Ours is smaller (0.25 M parameters with a 1024-token vehicle
+    vocabulary, most of them in the output head), sized by measurement for the rollout budget of 5 ms per
+    token step for 5 anchors x 40 agents on this 2-core CPU, where a step is ~30 small linear layers, six
+    attention passes and one relation embedding over ~200 rows: there the cost is mostly per operation, so
+    layers and operations were cut before width (2 agent layers of 3 attentions and one feed-forward each,
+    one relation MLP for all relation kinds, compiled attention and neighbour kernels), then the width."""
 
-    hidden: int = 64
-    """Feature width h (SMART-nano 64)."""
-    heads: int = 4
-    """Attention heads (SMART-nano 4)."""
+    hidden: int = 48
+    """Feature width h. Our choice: 48 (SMART-nano 64) measured 10% faster per step than 64."""
+    heads: int = 3
+    """Attention heads, 16 features each (SMART-nano: 4 of 16)."""
     map_layers: int = 2
     """Map self-attention blocks (SMART-nano 2)."""
     agent_layers: int = 2
-    """Agent layers, each temporal + map->agent + agent<->agent attention. Our choice: 2 (SMART-nano 4), for
-    the per-step latency budget (each layer costs ~3 ms per step for 5 anchors x 41 agents on this CPU)."""
-    fourier_bands: int = 8
-    """Learnable frequencies per relative feature. Our choice: 8 instead of SMART's 64; the relations are
-    three or four smooth scalars and the embedding is the largest per-pair cost."""
+    """Agent layers, each temporal, map->agent and agent<->agent attention, then one feed-forward block. Our
+    choices: 2 layers (SMART-nano 4), and one feed-forward per layer where SMART has one per attention: each
+    block is a fixed cost in every rollout step."""
+    fourier_bands: int = 4
+    """Learnable frequencies per relative feature. Our choice: 4 instead of SMART's 64; the relation features
+    are distances, cosines and sines (smooth, bounded), and the embedding is the largest per-pair cost."""
     rel_dim: int = 16
     """R: width of the relation embeddings. Our choice: every attention layer touches it once per pair and
     head (SMART projects a 128-wide embedding per pair and layer, affordable on a GPU only)."""
+    rel_hidden: int = 32
+    """Hidden width of the relation MLP (SMART: the model width)."""
     dropout: float = 0.1
     """Dropout on attention and feed-forward outputs (SMART 0.1)."""
     time_span: int = 4
@@ -138,40 +146,55 @@ def wrap(angle: torch.Tensor) -> torch.Tensor:
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
 
 
-def relation(dst: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
-    """Relative features (..., 5) of poses ``src`` seen from poses ``dst`` (broadcast): distance / 10 m, cosine
-    and sine of the bearing in the destination frame, cosine and sine of the heading difference. Cosines and
-    sines instead of SMART's raw angles: no jump at +-pi (a car right behind, an oncoming one), and a source at
-    the destination itself gets bearing (0, 0) whatever the signs of the zeros."""
+def relation(dst: torch.Tensor, src: torch.Tensor, back: torch.Tensor | float = 0.0) -> torch.Tensor:
+    """Relative features (..., 6) of poses ``src`` seen from poses ``dst`` (broadcast): distance / 10 m, cosine
+    and sine of the bearing in the destination frame, cosine and sine of the heading difference, and ``back``
+    (steps back of a temporal source, 0 otherwise; broadcast). Cosines and sines instead of SMART's raw angles:
+    no jump at +-pi (a car right behind, an oncoming one), and a source at the destination itself gets bearing
+    (0, 0) whatever the signs of the zeros."""
     dx, dy = src[..., 0] - dst[..., 0], src[..., 1] - dst[..., 1]
     c, s = torch.cos(dst[..., 2]), torch.sin(dst[..., 2])
     lx, ly = c * dx + s * dy, c * dy - s * dx
     dist = torch.hypot(lx, ly)
     inv = 1.0 / dist.clamp_min(1e-6)
     dh = src[..., 2] - dst[..., 2]
-    return torch.stack([dist / 10.0, lx * inv, ly * inv, torch.cos(dh), torch.sin(dh)], -1)
+    back = torch.as_tensor(back, dtype=dist.dtype, device=dist.device).expand_as(dist)
+    return torch.stack([dist / 10.0, lx * inv, ly * inv, torch.cos(dh), torch.sin(dh), back], -1)
 
 
 def nearest(dst: torch.Tensor, src: torch.Tensor, src_valid: torch.Tensor, k: int, radius: float
             ) -> tuple[torch.Tensor, torch.Tensor]:
     """Indices (B, N, k') of the k' = min(k, S) nearest valid sources ``src`` (Bs, S, 2) of each destination
-    ``dst`` (B, N, 2) and the mask (B, N, k') of those within ``radius`` [m]."""
+    ``dst`` (B, N, 2), nearest first (ties: lower index first), and the mask (B, N, k') of those within
+    ``radius`` [m]. Slots beyond the valid sources hold some invalid source, masked. On the CPU one compiled
+    pass (``kernels.knn``); elsewhere distance matrix and ``topk``."""
+    k = min(k, src.shape[1])
+    if dst.device.type == "cpu":
+        b, n = dst.shape[:2]
+        idx, within = torch.empty(b, n, k, dtype=torch.int64), torch.empty(b, n, k, dtype=torch.bool)
+        knn(dst.contiguous().numpy(), src.contiguous().numpy(), src_valid.contiguous().numpy(), radius,
+            idx.numpy(), within.numpy())
+        return idx, within
     dist = torch.cdist(dst, src)
     dist = dist.masked_fill(~src_valid[:, None, :], math.inf)
-    d, idx = torch.topk(dist, min(k, src.shape[1]), dim=-1, largest=False, sorted=True)
+    d, idx = torch.topk(dist, k, dim=-1, largest=False, sorted=True)
     return idx, d <= radius
+
+
+def flat_rows(src: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The rows (Bs S, C) of ``src`` (Bs, S, C) and ``idx`` (B, N, k) (per-batch indices) as indices into
+    them; Bs = B or 1."""
+    b, s = idx.shape[0], src.shape[1]
+    if src.shape[0] == 1:
+        return src[0], idx
+    return src.reshape(b * s, -1), idx + torch.arange(b, device=idx.device)[:, None, None] * s
 
 
 def gather(src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``src`` (Bs, S, C) rows picked by ``idx`` (B, N, k) -> (B, N, k, C); Bs = B or 1. One ``index_select``
     on the flattened rows (much faster on a CPU than batched advanced indexing)."""
-    b, s = idx.shape[0], src.shape[1]
-    if src.shape[0] == 1:
-        flat, rows = idx.reshape(-1), src[0]
-    else:
-        flat = (idx + torch.arange(b, device=idx.device)[:, None, None] * s).reshape(-1)
-        rows = src.reshape(b * s, -1)
-    return torch.index_select(rows, 0, flat).reshape(*idx.shape, src.shape[-1])
+    rows, flat = flat_rows(src, idx)
+    return torch.index_select(rows, 0, flat.reshape(-1)).reshape(*idx.shape, src.shape[-1])
 
 
 class Fourier(nn.Module):
@@ -188,72 +211,99 @@ class Fourier(nn.Module):
         return torch.cat([a.cos(), a.sin(), x[..., None]], -1).flatten(-2)
 
 
+REL_TEMPORAL, REL_MAP_AGENT, REL_SOCIAL, REL_MAP = range(4)
+"""Relation kinds: an agent's own earlier step, a map segment seen from an agent, another agent at the same
+step, a map segment seen from a map segment."""
+
+
 class Relation(nn.Module):
-    """Embedding (..., R) of relation features (..., D): Fourier features, then Linear-ReLU-Linear (SMART's
-    Fourier MLP), computed once per pair and shared by every layer; R is small because each layer's attention
-    touches it once per pair and head."""
+    """Embedding (..., R) of relation features (..., 6) of a relation kind (``REL_*``, broadcast): Fourier
+    features, Linear, + kind embedding, ReLU, Linear (SMART's Fourier MLP, one per relation kind there). Ours is
+    one MLP for all kinds with a learned per-kind offset after the first layer: a rollout step embeds its
+    temporal, map and agent relations in one call. Computed once per pair and shared by every layer; R is small
+    because each layer's attention touches it once per pair and head."""
 
-    def __init__(self, dims: int, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.fourier = Fourier(dims, cfg.fourier_bands)
-        self.mlp = nn.Sequential(nn.Linear(self.fourier.dim, cfg.hidden), nn.ReLU(), nn.Linear(cfg.hidden, cfg.rel_dim))
+        self.fourier = Fourier(6, cfg.fourier_bands)
+        self.first = nn.Linear(self.fourier.dim, cfg.rel_hidden)
+        self.kind = nn.Embedding(4, cfg.rel_hidden)
+        self.second = nn.Linear(cfg.rel_hidden, cfg.rel_dim)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.mlp(self.fourier(x))
+    def forward(self, x: torch.Tensor, kind: torch.Tensor | int) -> torch.Tensor:
+        kind = torch.as_tensor(kind, device=x.device)
+        return self.second(torch.relu(self.first(self.fourier(x)) + self.kind(kind)))
 
 
 class Block(nn.Module):
-    """Pre-LN multi-head attention of destinations x (..., h) over S sources each, then a feed-forward block,
-    both residual. Source keys/values k_s = W_k x_s, v_s = W_v x_s come from ``project`` (cacheable: they
-    depend on the source only); the relation features r_s (..., S, R) of the source seen from the destination
-    enter keys and values through per-head linear maps, k_s + W_kr r_s and v_s + W_vr r_s (SMART), evaluated
-    without forming them per pair:
+    """Pre-LN multi-head attention of destinations x (..., h) over S sources each, then (``feed_forward``) a
+    pre-LN feed-forward block, both residual. Source keys/values k_s = W_k x_s, v_s = W_v x_s come from
+    ``project`` (cacheable: they depend on the source only); the relation features r_s (..., S, R) of the
+    source seen from the destination enter keys and values through per-head linear maps, k_s + W_kr r_s and
+    v_s + W_vr r_s (SMART), evaluated without forming them per pair:
 
         score_s = (q . k_s + (W_kr^T q) . r_s) / sqrt(d),     y = sum_s p_s v_s + W_vr (sum_s p_s r_s),
 
     so a pair costs O(h + heads R) instead of the O(h R) of a per-pair projection."""
 
-    def __init__(self, cfg: ModelConfig):
+    def __init__(self, cfg: ModelConfig, feed_forward: bool = True):
         super().__init__()
         h, rel_dim = cfg.hidden, cfg.rel_dim
         self.heads, self.head_dim, self.rel_dim = cfg.heads, h // cfg.heads, rel_dim
-        self.ln_q, self.ln_src, self.ln_ff = nn.LayerNorm(h), nn.LayerNorm(h), nn.LayerNorm(h)
+        self.ln_q, self.ln_src = nn.LayerNorm(h), nn.LayerNorm(h)
         self.q = nn.Linear(h, h + cfg.heads * rel_dim)  # [q, W_kr^T q] in one product
         self.kv = nn.Linear(h, 2 * h)
         self.rel_v = nn.Linear(cfg.heads * rel_dim, h, bias=False)
         self.out = nn.Linear(h, h)
-        self.ff = nn.Sequential(nn.Linear(h, 4 * h), nn.ReLU(), nn.Linear(4 * h, h))
+        self.ff = (nn.Sequential(nn.LayerNorm(h), nn.Linear(h, 4 * h), nn.ReLU(), nn.Linear(4 * h, h))
+                   if feed_forward else None)
         self.drop = nn.Dropout(cfg.dropout)
 
     def project(self, src: torch.Tensor) -> torch.Tensor:
         """Keys and values (..., 2h) of source features (..., h)."""
         return self.kv(self.ln_src(src))
 
-    def forward(self, x: torch.Tensor, kv: torch.Tensor, rel: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """x (..., h); kv (..., S, 2h) from ``project``; rel (..., S, R); mask (..., S). Softmax over the
-        unmasked sources; a destination without any source gets a zero attention output."""
-        shape, hd, d, r_dim = x.shape, self.heads, self.head_dim, self.rel_dim
+    def forward(self, x: torch.Tensor, src: torch.Tensor, idx: torch.Tensor | None, rel: torch.Tensor,
+                mask: torch.Tensor) -> torch.Tensor:
+        """x (..., h); sources from ``project``, either per destination, ``src`` (..., S, 2h) with ``idx``
+        None, or as rows ``src`` (M, 2h) picked by ``idx`` (..., S) int64; rel (..., S, R); mask (..., S).
+        Softmax over the unmasked sources; a destination without any source gets a zero attention output.
+        With autograd on (training) or off the CPU: torch ops; otherwise one compiled pass for gather, scores,
+        softmax and weighted sums (``kernels.attention``, the same arithmetic)."""
+        hd, d, r_dim = self.heads, self.head_dim, self.rel_dim
         h = hd * d
         q = self.q(self.ln_q(x)).reshape(-1, h + hd * r_dim)
         n, scale = q.shape[0], 1.0 / math.sqrt(d)
-        kv = kv.reshape(n, -1, 2, hd, d)
-        r = rel.reshape(n, kv.shape[1], r_dim)
-        # The relation terms as batched products over the S sources, (n, S, R) @ (n, R, heads), with the scale
-        # folded into the same call: about a third of the time of broadcast products and sums on a CPU.
-        score = torch.baddbmm((q[:, None, :h].reshape(n, 1, hd, d) * kv[:, :, 0]).sum(-1), r,
-                              q[:, h:].reshape(n, hd, r_dim).transpose(1, 2), beta=scale, alpha=scale)
-        off = ~mask.reshape(n, -1, 1)
-        att = torch.softmax(score.masked_fill(off, NEG), dim=1).masked_fill(off, 0.0)  # (n, S, heads)
-        y = ((att[..., None] * kv[:, :, 1]).sum(1).reshape(n, h)
-             + self.rel_v(torch.bmm(att.transpose(1, 2), r).reshape(n, hd * r_dim)))
-        x = x + self.drop(self.out(y.reshape(shape)))
-        return x + self.drop(self.ff(self.ln_ff(x)))
+        num_src = mask.shape[-1]
+        if torch.is_grad_enabled() or x.device.type != "cpu":
+            kv = src if idx is None else torch.index_select(src, 0, idx.reshape(-1))
+            kv = kv.reshape(n, num_src, 2, hd, d)
+            r = rel.reshape(n, num_src, r_dim)
+            # The relation terms as batched products over the S sources, (n, S, R) @ (n, R, heads), with the
+            # scale folded into the same call: about a third of the time of broadcast products and sums.
+            score = torch.baddbmm((q[:, None, :h].reshape(n, 1, hd, d) * kv[:, :, 0]).sum(-1), r,
+                                  q[:, h:].reshape(n, hd, r_dim).transpose(1, 2), beta=scale, alpha=scale)
+            off = ~mask.reshape(n, -1, 1)
+            att = torch.softmax(score.masked_fill(off, NEG), dim=1).masked_fill(off, 0.0)  # (n, S, heads)
+            y = (att[..., None] * kv[:, :, 1]).sum(1).reshape(n, h)
+            rel_sum = torch.bmm(att.transpose(1, 2), r).reshape(n, hd * r_dim)
+        else:
+            if idx is None:
+                src, idx = src.reshape(n * num_src, 2 * h), torch.arange(n * num_src).reshape(n, num_src)
+            y, rel_sum = q.new_empty(n, h), q.new_empty(n, hd * r_dim)
+            q_np = q.numpy()
+            attention(q_np, src.contiguous().numpy(), idx.reshape(n, num_src).contiguous().numpy(),
+                      rel.reshape(n, num_src, r_dim).contiguous().numpy(),
+                      mask.reshape(n, num_src).contiguous().numpy(), hd, q_np.dtype.type(scale), y.numpy(),
+                      rel_sum.numpy())
+        x = x + self.drop(self.out((y + self.rel_v(rel_sum)).reshape(x.shape)))
+        return x if self.ff is None else x + self.drop(self.ff(x))
 
 
 class AgentLayer(nn.Module):
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        self.temporal, self.map, self.social = Block(cfg), Block(cfg), Block(cfg)
+        self.temporal, self.map, self.social = Block(cfg, False), Block(cfg, False), Block(cfg)
 
 
 class SmartModel(nn.Module):
@@ -279,8 +329,7 @@ class SmartModel(nn.Module):
         self.size_emb = nn.Linear(2, h)
         self.segment_mlp = nn.Sequential(nn.Linear(4, h), nn.ReLU(), nn.Linear(h, h))
         self.segment_kind = nn.Embedding(3, h)
-        self.rel_map, self.rel_temporal = Relation(5, cfg), Relation(6, cfg)
-        self.rel_map_agent, self.rel_social = Relation(5, cfg), Relation(5, cfg)
+        self.rel = Relation(cfg)
         self.map_blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.map_layers))
         self.layers = nn.ModuleList(AgentLayer(cfg) for _ in range(cfg.agent_layers))
         self.head = nn.Sequential(nn.Linear(h, h), nn.LayerNorm(h), nn.ReLU(), nn.Linear(h, n))
@@ -315,10 +364,10 @@ class SmartModel(nn.Module):
         cfg = self.cfg
         x = self.segment_mlp(points.flatten(-2)) + self.segment_kind(kind)
         idx, mask = nearest(pose[..., :2], pose[..., :2], valid, cfg.map_neighbours, cfg.map_radius)
-        rel = self.rel_map(relation(pose[:, :, None], gather(pose, idx)))
+        rel = self.rel(relation(pose[:, :, None], gather(pose, idx)), REL_MAP)
         mask = mask & valid[..., None]
         for block in self.map_blocks:
-            x = block(x, gather(block.project(x), idx), rel, mask)
+            x = block(x, *flat_rows(block.project(x), idx), rel, mask)
         return tuple(layer.map.project(x) for layer in self.layers)
 
     def _relations(self, pose: torch.Tensor, valid: torch.Tensor, window_pose: torch.Tensor,
@@ -329,20 +378,19 @@ class SmartModel(nn.Module):
         cfg = self.cfg
         b, a, tq = valid.shape
         back = torch.arange(window_pose.shape[-2], device=pose.device, dtype=pose.dtype)
-        rel = relation(pose[..., None, :], window_pose)
-        t_rel = self.rel_temporal(torch.cat([rel, back.expand(rel.shape[:-1])[..., None]], -1))
+        t_rel = self.rel(relation(pose[..., None, :], window_pose, back), REL_TEMPORAL)
         t_mask = window_valid & valid[..., None]
         flat, flat_valid = pose.reshape(b, a * tq, 3), valid.reshape(b, a * tq)
         m_idx, m_mask = nearest(flat[..., :2], map_pose[..., :2], map_valid, cfg.map_agent_neighbours,
                                 cfg.map_agent_radius)
-        m_rel = self.rel_map_agent(relation(flat[:, :, None], gather(map_pose, m_idx)))
+        m_rel = self.rel(relation(flat[:, :, None], gather(map_pose, m_idx)), REL_MAP_AGENT)
         m_mask = m_mask & flat_valid[..., None]
         # Agent <-> agent per step: time folded into the batch, (B Tq, A, ...).
         per_step = pose.transpose(1, 2).reshape(b * tq, a, 3)
         step_valid = valid.transpose(1, 2).reshape(b * tq, a)
         a_idx, a_mask = nearest(per_step[..., :2], per_step[..., :2], step_valid, cfg.agent_neighbours,
                                 cfg.agent_radius)
-        a_rel = self.rel_social(relation(per_step[:, :, None], gather(per_step, a_idx)))
+        a_rel = self.rel(relation(per_step[:, :, None], gather(per_step, a_idx)), REL_SOCIAL)
         a_mask = a_mask & step_valid[..., None]
         return (t_rel, t_mask), (m_idx, m_rel, m_mask), (a_idx, a_rel, a_mask)
 
@@ -356,10 +404,10 @@ class SmartModel(nn.Module):
         for index, (layer, mkv) in enumerate(zip(self.layers, map_kv, strict=True)):
             kv = layer.temporal.project(x)
             projected.append(kv)
-            x = layer.temporal(x, temporal_kv(index, kv), t_rel, t_mask)
-            x = layer.map(x.reshape(b, a * tq, h), gather(mkv, m_idx), m_rel, m_mask)
+            x = layer.temporal(x, temporal_kv(index, kv), None, t_rel, t_mask)
+            x = layer.map(x.reshape(b, a * tq, h), *flat_rows(mkv, m_idx), m_rel, m_mask)
             x = x.reshape(b, a, tq, h).transpose(1, 2).reshape(b * tq, a, h)
-            x = layer.social(x, gather(layer.social.project(x), a_idx), a_rel, a_mask)
+            x = layer.social(x, *flat_rows(layer.social.project(x), a_idx), a_rel, a_mask)
             x = x.reshape(b, tq, a, h).transpose(1, 2)
         return x, projected
 
@@ -403,19 +451,20 @@ class SmartModel(nn.Module):
         m_idx, m_mask = nearest(xy, cache.map_pose[..., :2], cache.map_valid, cfg.map_agent_neighbours,
                                 cfg.map_agent_radius)
         a_idx, a_mask = nearest(xy, xy, valid, cfg.agent_neighbours, cfg.agent_radius)
-        rel = relation(pose[:, :, None], torch.cat([win_pose, gather(cache.map_pose, m_idx), gather(pose, a_idx)], 2))
-        back = torch.arange(w, dtype=rel.dtype).expand(b, a, w)[..., None]
-        km = m_idx.shape[-1]
-        t_rel = self.rel_temporal(torch.cat([rel[:, :, :w], back], -1))
-        m_rel, a_rel = self.rel_map_agent(rel[:, :, w: w + km]), self.rel_social(rel[:, :, w + km:])
+        km, ka = m_idx.shape[-1], a_idx.shape[-1]
+        kinds = torch.tensor([REL_TEMPORAL] * w + [REL_MAP_AGENT] * km + [REL_SOCIAL] * ka)
+        back = torch.cat([torch.arange(w, dtype=pose.dtype), torch.zeros(km + ka, dtype=pose.dtype)])
+        src = torch.cat([win_pose, gather(cache.map_pose, m_idx), gather(pose, a_idx)], 2)
+        rel = self.rel(relation(pose[:, :, None], src, back), kinds)  # (B, A, W + km + ka, R)
+        t_rel, m_rel, a_rel = rel[:, :, :w], rel[:, :, w: w + km], rel[:, :, w + km:]
         here = valid[..., None]
         t_mask, m_mask, a_mask = win_valid & here, m_mask & here, a_mask & here
         windows = []
         for layer, kv, map_kv in zip(self.layers, cache.kv, cache.map_kv, strict=True):
             windows.append(torch.cat([layer.temporal.project(x)[:, :, None], kv[:, :, : w - 1]], 2))
-            x = layer.temporal(x, windows[-1], t_rel, t_mask)
-            x = layer.map(x, gather(map_kv, m_idx), m_rel, m_mask)
-            x = layer.social(x, gather(layer.social.project(x), a_idx), a_rel, a_mask)
+            x = layer.temporal(x, windows[-1], None, t_rel, t_mask)
+            x = layer.map(x, *flat_rows(map_kv, m_idx), m_rel, m_mask)
+            x = layer.social(x, *flat_rows(layer.social.project(x), a_idx), a_rel, a_mask)
         return x, cache._replace(pose=win_pose, valid=win_valid, kv=tuple(windows))
 
     # ---------------------------------------------------------------- outputs

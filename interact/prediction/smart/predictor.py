@@ -83,6 +83,7 @@ class SmartPredictor:
         with torch.inference_mode():
             self.table = self.model.token_table()  # (3, N+1, h): embeds every token once, not per cycle
         self._map: tuple[object, MapPolylines, MapSegments] | None = None
+        self.last_timings: dict = {}  # of the latest predict call, see prediction_latency
 
     def _segments(self, scene: Scene) -> tuple[MapPolylines, MapSegments]:
         """Polylines and segments of the scene's map, recomputed only when the map object changes."""
@@ -93,7 +94,8 @@ class SmartPredictor:
 
     def context(self, scene: Scene) -> RolloutContext:
         polylines, segments = self._segments(scene)
-        return build_context(log_from_scene(scene, polylines), self.vocab, segments, self.windows)
+        log = log_from_scene(scene, polylines, min_history=self.vocab.config.shift)
+        return build_context(log, self.vocab, segments, self.windows)
 
     def predict_samples(self, scene: Scene, anchors: np.ndarray, horizon: int, rng: np.random.Generator,
                         samples: int | None = None) -> list[Prediction]:
@@ -102,7 +104,9 @@ class SmartPredictor:
         k = anchors.shape[0]
         shift = self.vocab.config.shift
         num_tokens = max(1, -(-horizon // shift))
+        start = time.perf_counter()
         ctx = self.context(scene)
+        context_ms = 1e3 * (time.perf_counter() - start)
         base = int(rng.integers(2**62))
         # One generator per (anchor, sample): rollout b = k * samples + s draws the same whatever the batch.
         seeds = [int(np.random.SeedSequence([base, i, s]).generate_state(1)[0]) for i in range(k)
@@ -130,6 +134,9 @@ class SmartPredictor:
             vel[:, r] = v
             valid[:, r] = True
             out.append(Prediction(xy, heading, vel, valid))
+        self.last_timings = {"context_ms": context_ms, "prefill_ms": result.prefill_ms,
+                             "token_ms": result.token_ms, "total_ms": 1e3 * (time.perf_counter() - start),
+                             "num_agents": len(ctx.agents)}
         return out
 
     def predict(self, scene: Scene, anchors: np.ndarray, horizon: int, rng: np.random.Generator) -> Prediction:
@@ -138,33 +145,29 @@ class SmartPredictor:
 
 def prediction_latency(predictor: SmartPredictor, scene: Scene, anchors: np.ndarray, horizon: int = 50,
                        repeat: int = 10, seed: int = 0) -> dict[str, float]:
-    """Wall time of ``predict`` (median over ``repeat`` runs after one warm-up) and per token step:
-    ``prediction_ms_per_token`` = median total / number of tokens (history prefill, map encoding and the
-    numpy bookkeeping included), ``step_ms`` = median of the incremental model steps alone."""
+    """Wall times [ms] of ``predict`` for ``anchors`` on ``scene``, medians over ``repeat`` calls after one
+    warm-up, split as the call measured them (``SmartPredictor.last_timings``):
+
+    * ``prediction_ms_per_token``: one token step of all rollouts together, the token loop's time over its
+      tokens (top-k sampling, ego forcing, decoding to poses, the incremental model step; the last token has
+      no model step after it);
+    * ``step_ms``: the token steps that include the model step (the median one);
+    * ``prefill_ms``: map encoding and history prefill, once per call; ``context_ms``: scene to tokens;
+    * ``prediction_ms``: the whole call (the constant-velocity forecast of agents the model does not roll
+      and the output assembly included)."""
     rng = np.random.default_rng(seed)
     predictor.predict(scene, anchors, horizon, rng)
-    totals = []
+    calls = []
     for _ in range(repeat):
-        t = time.perf_counter()
         predictor.predict(scene, anchors, horizon, rng)
-        totals.append(time.perf_counter() - t)
-    ctx = predictor.context(scene)
-    n = max(1, -(-horizon // predictor.vocab.config.shift))
-    steps = []
-    model = predictor.model
-    table = predictor.table
-    with torch.inference_mode():
-        _, cache = model(ctx.batch, return_cache=True, table=table)
-        cache = cache.expand(anchors.shape[0])
-        pose = ctx.batch.pose[:, :, -1].expand(anchors.shape[0], -1, -1)
-        token = torch.zeros(pose.shape[:2], dtype=torch.int64)
-        valid = torch.ones(pose.shape[:2], dtype=torch.bool)
-        for _ in range(repeat):
-            t = time.perf_counter()
-            feats, _ = model.step(cache, pose, token, valid, table)
-            model.logits(feats, ctx.batch.kind.expand(anchors.shape[0], -1))
-            steps.append(time.perf_counter() - t)
-    total = float(np.median(totals))
-    return {"prediction_ms": 1e3 * total, "prediction_ms_per_token": 1e3 * total / n,
-            "step_ms": 1e3 * float(np.median(steps)), "num_tokens": n, "num_anchors": int(anchors.shape[0]),
-            "num_agents": int(len(ctx.agents))}
+        calls.append(predictor.last_timings)
+    tokens = [c["token_ms"] for c in calls]
+
+    def med(values) -> float:
+        return float(np.median(values))
+
+    return {"prediction_ms": med([c["total_ms"] for c in calls]),
+            "prediction_ms_per_token": med([np.mean(t) for t in tokens]),
+            "step_ms": med([x for t in tokens for x in t[:-1]] or [0.0]),
+            "prefill_ms": med([c["prefill_ms"] for c in calls]), "context_ms": med([c["context_ms"] for c in calls]),
+            "num_tokens": len(tokens[0]), "num_anchors": int(anchors.shape[0]), "num_agents": calls[0]["num_agents"]}

@@ -13,6 +13,7 @@ Per rollout b (anchors x samples, all sharing one history and one encoded map) a
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +22,7 @@ import torch
 from interact.core.types import AgentType
 from interact.prediction.smart.data import TrafficLog
 from interact.prediction.smart.dataset import WindowConfig
+from interact.prediction.smart.kernels import sample_top_k as kernel_sample_top_k
 from interact.prediction.smart.model import Batch, SmartModel
 from interact.prediction.smart.tokenizer import MapSegments, MotionVocabulary, compose, tokenize_log, vocab_type
 
@@ -85,20 +87,24 @@ def build_context(log: TrafficLog, vocab: MotionVocabulary, segments: MapSegment
 @dataclass(frozen=True, eq=False)
 class RolloutResult:
     """``tokens`` (B, A, n) chosen tokens, ``poses`` (B, A, n shift + 1, 3) 10 Hz world poses from the
-    current step on, ``logits`` (n, B, A, N) of every decision (only with ``return_logits``)."""
+    current step on, ``logits`` (n, B, A, N) of every decision (only with ``return_logits``); wall times
+    [ms] of the prefill (map encoding and history) and of the n token steps (sampling, forcing, decoding and
+    the incremental model step, all rollouts together)."""
 
     tokens: np.ndarray
     poses: np.ndarray
     logits: np.ndarray | None = None
+    prefill_ms: float = 0.0
+    token_ms: tuple[float, ...] = ()
 
 
-def sample_top_k(logits: torch.Tensor, top_k: int, generators: list[torch.Generator]) -> torch.Tensor:
+def sample_top_k(logits: torch.Tensor, top_k: int, generators: list[torch.Generator]) -> np.ndarray:
     """Tokens (B, A): per row b, a draw from softmax over the ``top_k`` largest logits (B, A, N), by the
-    Gumbel-max trick with uniforms from ``generators[b]``."""
-    values, index = logits.topk(top_k, dim=-1)
-    u = torch.stack([torch.rand(values.shape[1:], generator=g, dtype=values.dtype) for g in generators])
-    gumbel = -torch.log(-torch.log(u.clamp(1e-12, 1.0 - 1e-7)))
-    return index.gather(-1, (values + gumbel).argmax(-1, keepdim=True))[..., 0]
+    Gumbel-max trick with uniforms from ``generators[b]`` (one compiled pass, ``kernels.sample_top_k``)."""
+    u = torch.stack([torch.rand((logits.shape[1], top_k), generator=g, dtype=logits.dtype) for g in generators])
+    tokens = np.empty(logits.shape[:2], dtype=np.int64)
+    kernel_sample_top_k(logits.contiguous().numpy(), u.clamp(1e-12, 1.0 - 1e-7).numpy(), tokens)
+    return tokens
 
 
 @torch.inference_mode()
@@ -113,6 +119,7 @@ def rollout(model: SmartModel, vocab: MotionVocabulary, ctx: RolloutContext, num
     kinds, a = ctx.kinds, len(ctx.kinds)
     generators = [torch.Generator().manual_seed(int(s)) for s in seeds]
     table = model.token_table() if table is None else table
+    start = time.perf_counter()
     feats, cache = model(ctx.batch, return_cache=True, table=table)
     kind_t = ctx.batch.kind.expand(b, -1)
     logits = model.logits(feats[:, :, -1], ctx.batch.kind).expand(b, -1, -1)
@@ -123,10 +130,11 @@ def rollout(model: SmartModel, vocab: MotionVocabulary, ctx: RolloutContext, num
     poses[:, :, 0] = pose
     tokens = np.zeros((b, a, num_tokens), dtype=np.int64)
     all_logits = []
+    clock = [start, time.perf_counter()]
     for i in range(num_tokens):
         if return_logits:
             all_logits.append(logits.numpy().copy())
-        tok = sample_top_k(logits, top_k, generators).numpy().copy()
+        tok = sample_top_k(logits, top_k, generators)
         tok[:, ctx.static] = 0
         if ego_targets is not None and ctx.ego >= 0:
             tok[:, ctx.ego], _ = vocab.match(np.full(b, kinds[ctx.ego]), pose[:, ctx.ego], ego_targets[:, i])
@@ -139,4 +147,7 @@ def rollout(model: SmartModel, vocab: MotionVocabulary, ctx: RolloutContext, num
             shifted = torch.as_tensor(pose - ctx.origin, dtype=torch.float32)
             feats, cache = model.step(cache, shifted, torch.as_tensor(tok), valid, table)
             logits = model.logits(feats, kind_t)
-    return RolloutResult(tokens, poses, np.stack(all_logits) if return_logits else None)
+        clock.append(time.perf_counter())
+    ms = 1e3 * np.diff(clock)
+    return RolloutResult(tokens, poses, np.stack(all_logits) if return_logits else None, float(ms[0]),
+                         tuple(float(t) for t in ms[1:]))

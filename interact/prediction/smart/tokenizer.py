@@ -23,12 +23,14 @@ two points in that frame and the polyline kind. No map vocabulary: the model emb
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from interact.core.geometry import wrap_angle
 from interact.core.types import AgentType
 from interact.prediction.smart.data import MapPolylines, TrafficLog
+from interact.prediction.smart.kernels import match_tokens
 
 VOCAB_TYPES = ("vehicle", "pedestrian", "cyclist")
 """The vocabularies, indexed by ``vocab_type``: one per moving agent type (SMART veh / ped / cyc)."""
@@ -140,19 +142,19 @@ class MotionVocabulary:
         squared corner distance of the nominal boxes, in closed form (the corners are centred, so cross terms
         vanish): ``|dp|^2 + (1 - cos dtheta) (l^2 + w^2) / 2`` -- no corner arrays, fast enough to tokenise
         thousands of logs and to condition every rollout step."""
-        cfg = self.config
-        ids = np.zeros(len(kinds), dtype=np.int64)
-        reached = np.zeros((len(kinds), 3))
-        for k in np.unique(kinds):
-            sel = np.flatnonzero(kinds == k)
-            goal = relative(pose[sel], target[sel])  # (a, 3) target in each start frame
-            final = self.trajectories[k][:, -1]  # (N, 3)
-            spread = 0.5 * (cfg.box_length[k] ** 2 + cfg.box_width[k] ** 2)
-            d2 = ((goal[:, None, 0] - final[None, :, 0]) ** 2 + (goal[:, None, 1] - final[None, :, 1]) ** 2
-                  + spread * (1.0 - np.cos(goal[:, None, 2] - final[None, :, 2])))
-            ids[sel] = d2.argmin(1)
-            reached[sel] = compose(pose[sel], self.trajectories[k][ids[sel], -1])
+        ids, reached = np.empty(len(kinds), dtype=np.int64), np.empty((len(kinds), 3))
+        finals, sizes, spread = self._match_tables
+        match_tokens(np.asarray(kinds, dtype=np.int64), np.ascontiguousarray(pose, dtype=float),
+                     np.ascontiguousarray(target, dtype=float), finals, sizes, spread, ids, reached)
         return ids, reached
+
+    @cached_property
+    def _match_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Final token poses (3, N_max, 3), sizes (3,) and corner spreads (l^2 + w^2) / 2 (3,) for ``match``."""
+        traj, sizes = self.padded()
+        cfg = self.config
+        spread = np.array([0.5 * (cfg.box_length[k] ** 2 + cfg.box_width[k] ** 2) for k in range(len(sizes))])
+        return np.ascontiguousarray(traj[:, :, -1]), sizes.astype(np.int64), spread
 
     def decode(self, kinds: np.ndarray, pose: np.ndarray, ids: np.ndarray) -> np.ndarray:
         """10 Hz poses (A, shift, 3) of tokens ``ids`` (A,) started at ``pose`` (A, 3): frames 1..shift."""
