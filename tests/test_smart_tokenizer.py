@@ -103,6 +103,25 @@ def test_match_target_reaches_the_target_within_token_resolution():
     assert np.linalg.norm(reached[:, :2] - target[:, :2], axis=-1).max() < 0.2
 
 
+def test_match_is_the_argmin_of_the_closed_form_corner_distance():
+    """The compiled ``match`` picks, per agent and own vocabulary, the first token minimising
+    |dp|^2 + (l^2 + w^2) / 2 (1 - cos dtheta) in the start frame (brute force in numpy here)."""
+    vocab = synthetic_vocabulary(0)
+    cfg = vocab.config
+    rng = np.random.default_rng(4)
+    kinds = rng.integers(0, 3, 200)
+    start = rng.normal(size=(200, 3)) * [30.0, 30.0, 2.0]
+    target = compose(start, rng.normal(size=(200, 3)) * [3.0, 1.0, 0.2])
+    ids, reached = vocab.match(kinds, start, target)
+    for a, k in enumerate(kinds):
+        goal, final = relative(start[a], target[a]), vocab.trajectories[k][:, -1]
+        spread = 0.5 * (cfg.box_length[k] ** 2 + cfg.box_width[k] ** 2)
+        d2 = ((goal[:2] - final[:, :2]) ** 2).sum(-1) + spread * (1.0 - np.cos(goal[2] - final[:, 2]))
+        assert ids[a] == int(np.argmin(d2))
+    np.testing.assert_allclose(reached, np.stack([compose(start[a], vocab.trajectories[k][ids[a], -1])
+                                                  for a, k in enumerate(kinds)]), atol=1e-9)
+
+
 def test_vocabulary_from_empty_types_borrows_vehicle_tokens():
     vocab = build_vocabulary([synthetic_log(0)], TINY_TOKENIZER, 0)
     np.testing.assert_array_equal(vocab.trajectories[1], vocab.trajectories[0][: TINY_TOKENIZER.vocab_size[1]])
