@@ -208,8 +208,8 @@ class TrafficLog:
 def log_from_scene(scene: Scene, polylines: MapPolylines | None = None, min_history: int = 0) -> TrafficLog:
     """The scene's history as a ``TrafficLog`` (H steps): the ego in column 0 (its box centre and heading at
     every history step are reconstructed backwards from the current state at constant speed and heading,
-    the scene holds no ego history), then ``scene.agents`` in their order. An agent valid now but observed for
-    at only some of the ``min_history`` steps before now gets the others the same way, from its current velocity
+    the scene holds no ego history), then ``scene.agents`` in their order. An agent valid now but not observed
+    at some of the ``min_history`` steps before now gets those steps the same way, from its current velocity
     (the predictor passes one token's length: without a past token the model cannot see an agent's speed, and
     a car first seen parked was rolled like one entering at traffic speed). ``polylines`` defaults to
     ``map_polylines(scene.map)`` (pass a cached one: it depends only on the map)."""

@@ -1,11 +1,18 @@
-"""Compiled inference kernels of the SMART-style model (``model.py``), numba ``@njit(cache=True)``.
+"""Compiled inference kernels of the SMART-style model (``model.py``, ``rollout.py``, ``tokenizer.py``), numba
+``@njit(cache=True)``.
 
 A rollout step evaluates six attention sublayers over ~200 destinations (5 anchors x ~40 agents) with 4-8
 sources each. As torch ops each sublayer is a dozen small passes (gather, products, softmax over a non-last
 axis, masking, weighted sums), most of whose time is memory traffic and dispatch over tensors of ~10^5
-floats; the kernel below does gather, scores, softmax and weighted sums in one pass per destination, with the
-same arithmetic as ``Block.forward`` (float32, max-subtracted softmax). Training keeps the torch path
-(autograd); ``tests/test_smart_model.py`` checks that both give the same features.
+floats. The kernels do such work in one pass each, with the same arithmetic as the code they stand for:
+
+* ``attention``: gather, scores, masked softmax and weighted sums of ``Block.forward`` (float32, max-subtracted
+  softmax); training keeps the torch path for autograd;
+* ``knn``: the k nearest valid sources of ``model.nearest`` (instead of a distance matrix and ``topk``);
+* ``match_tokens``: ``MotionVocabulary.match`` (the ego's conditioned token every step, and tokenisation);
+* ``sample_top_k``: top-k Gumbel-max sampling of ``rollout.sample_top_k``.
+
+``tests/test_smart_model.py`` and ``tests/test_smart_tokenizer.py`` check each against its torch / numpy form.
 """
 
 from __future__ import annotations
