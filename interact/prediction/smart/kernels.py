@@ -22,6 +22,8 @@ import math
 import numpy as np
 from numba import njit
 
+from interact.core.dynamics import _wrap
+
 
 @njit(cache=True, fastmath=True)
 def attention(q, src, idx, rel, mask, heads, scale, y, rel_sum):
@@ -120,11 +122,6 @@ def knn(dst, src, valid, radius, idx, within):
                     s += 1
                 idx[b, i, j] = s if s < s_count else 0
                 s += 1
-
-
-@njit(cache=True)
-def _wrap(angle):
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @njit(cache=True)
