@@ -14,12 +14,28 @@
    control bounds and rolled out again, so the kept controls reproduce the anchor exactly).
 4. Candidates are ranked by the score; ``N`` anchors are chosen by farthest-point sampling in
    trajectory space (mean position distance over the horizon) seeded with the best candidate.
+
+Closed-loop additions (each an ``AnchorConfig`` switch; ``AnchorConfig.paper()`` turns them off):
+
+* ``speed_model = "idm"``: the kappa targets of each lane are unrolled with PDM-Closed's IDM against the leader
+  on that lane (agents on or entering it under a constant-velocity forecast, stopped objects, red-light
+  pseudo-objects), so every path has "follow the leader" variants; Eq. 1 is IDM's free-road limit. The
+  target is also capped by the curvature ahead,
+  ``v_cap(s) = min_{s' >= s} sqrt(v_c(s')^2 + 2 b_c (s' - s))``,
+  ``v_c = min(sqrt(a_lat / |k|), r_max / |k|)`` (lateral-acceleration and yaw-rate limits, k the lane's
+  curvature), so turns are entered at a speed the comfort bounds allow.
+* ``join_max_heading_change``: a join point never lies beyond the point where its lane has turned by more
+  than this from the lane heading beside the ego, so a Bézier chord does not cut through a junction turn.
+* ``one_lane_at_a_time``: the route lane beside the ego is a path only when it is the ego's lane or a
+  neighbour (lane changes toward a goal two lanes away happen one lane at a time).
+* ``admissible_first``: farthest-point sampling runs over the admissible candidates (discrete PDM gates
+  pass under the forecast) first and fills up with the others only when fewer than N are admissible.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -28,7 +44,9 @@ from interact.core.dynamics import rollout, state_from_ego
 from interact.core.geometry import interpolate_polyline, polyline_arclength, project_to_polyline
 from interact.core.timing import DT
 from interact.core.types import Scene, VehicleParams
-from interact.planning.paths import centerline_path, current_lane
+from interact.planning.paths import centerline_path, current_lane, path_headings
+from interact.planning.pdm_closed import Obstacles, PDMClosedConfig, ProposalPath, generate_proposals, obstacles_from
+from interact.prediction.constant_velocity import ConstantVelocityPredictor
 
 
 @dataclass(frozen=True)
@@ -55,6 +73,43 @@ class AnchorConfig:
     """v_lim [m/s] where a lane has none (PDM-Closed's fallback_target_velocity, REFERENCE §2)."""
     reference_steps: int = 90
     """Length of each reference (8 s output + the tracker's 1 s look-ahead)."""
+    speed_model: str = "idm"
+    """``"constant-rate"``: Eq. 1-2 literally (the paper); ``"idm"``: the kappa targets unrolled with IDM against
+    the leader on each lane and capped by curvature (module docstring; ours: no paper anchor keeps a gap, so
+    every anchor ran into a braking leader and CEM had to invent the stop). IDM's s_0, T and exponent are
+    PDM-Closed's (``PDMClosedConfig``), a_max / b are ``accel`` / ``decel``."""
+    max_lateral_accel: float = 4.0
+    """a_lat [m/s^2] of the curvature cap (ours; nuPlan's comfort bound is 4.89); 0 disables the cap."""
+    max_yaw_rate: float = 0.85
+    """r_max [rad/s] of the curvature cap (ours: below nuPlan's 0.95 comfort bound)."""
+    curve_decel: float = 2.0
+    """b_c [m/s^2] of the curvature cap's look-ahead: how early the ego slows for a turn (ours)."""
+    join_max_heading_change: float = 0.35
+    """[rad] a join point lies before its lane turns by more than this (about 20 deg; ours: the paper's fixed
+    look-ahead times bridged 8 m-radius junction turns); ``inf`` disables."""
+    idm_steps: int = 50
+    """Steps of the IDM unroll (ours: the 4 s plan plus the tracker's 1 s look-ahead; later reference poses
+    continue at the last speed and serve only the 8 s output)."""
+    idm_update_rate: int = 4
+    """Steps between leader searches of the IDM unroll (ours: 0.4 s, half PDM's rate of 2 steps, for latency;
+    the leader is searched at the first step either way)."""
+    one_lane_at_a_time: bool = True
+    """Drop the route lane beside the ego as a path unless it is the ego's lane or a neighbour (ours)."""
+    admissible_first: bool = True
+    """Farthest-point sampling over discretely admissible candidates first (ours)."""
+
+    @classmethod
+    def paper(cls) -> AnchorConfig:
+        """The paper's literal anchor generation (Sec. III-A): Eq. 1-2 speed profiles, fixed join times, the
+        route lane as a path wherever it is, farthest-point sampling over all candidates."""
+        return cls(speed_model="constant-rate", max_lateral_accel=0.0, join_max_heading_change=float("inf"),
+                   one_lane_at_a_time=False, admissible_first=False)
+
+    def __post_init__(self) -> None:
+        if self.speed_model not in ("idm", "constant-rate"):
+            raise ValueError(f"speed_model must be 'idm' or 'constant-rate', got {self.speed_model!r}")
+        if self.max_lateral_accel < 0 or self.max_yaw_rate <= 0 or self.curve_decel <= 0:
+            raise ValueError("need max_lateral_accel >= 0, max_yaw_rate > 0 and curve_decel > 0")
 
 
 @dataclass(frozen=True)
@@ -65,7 +120,7 @@ class AnchorSet:
     that reproduce them; ``references`` (N, R, 3) the tracked reference poses; ``paths`` the path
     polylines Gamma (xy (P, 2), s (P,)); ``labels`` e.g. ``"lane=1_2 join=3.0s kappa=0.8"``;
     ``candidate_scores`` (C,) the ranking score of every candidate and ``indices`` (N,) which
-    candidates were kept.
+    candidates were kept; ``lane_ids`` (N,) the lane each anchor's path ends on (None where it follows no lane).
     """
 
     states: np.ndarray
@@ -75,6 +130,7 @@ class AnchorSet:
     labels: tuple[str, ...]
     candidate_scores: np.ndarray
     indices: np.ndarray
+    lane_ids: tuple[str | None, ...] = ()
 
 
 def bezier_join(start: np.ndarray, end: np.ndarray, num: int = 32) -> np.ndarray:
@@ -103,6 +159,76 @@ def speed_profile(
     return v, s
 
 
+MIN_CAPPED_JOIN = 3.0
+"""[m] shortest join when a turn caps it (ours: a shorter Bézier chord asks for more steering than the bicycle's
+rate limit gives)."""
+
+
+def _turn_distance(xy: np.ndarray, s: np.ndarray, s_from: float, max_change: float) -> float:
+    """Arc length [m] from ``s_from`` to the first vertex where the path heading differs from its heading at
+    ``s_from`` by more than ``max_change`` [rad]; inf if it never does."""
+    if not np.isfinite(max_change):
+        return np.inf
+    heading = path_headings(xy)
+    h0 = np.interp(s_from, s, heading)
+    beyond = np.flatnonzero((s > s_from) & (np.abs(heading - h0) > max_change))
+    return float(s[beyond[0]] - s_from) if beyond.size else np.inf
+
+
+def curvature_speed_cap(xy: np.ndarray, s: np.ndarray, config: AnchorConfig, spacing: float = 0.5) -> np.ndarray:
+    """Speed cap (G,) [m/s] on the grid ``g * spacing`` of a path (module docstring): the largest speed from
+    which the ego can slow at ``curve_decel`` to every later point's curvature speed
+    ``min(sqrt(a_lat / |k|), r_max / |k|)``. Closed form of the backward recursion: with
+    ``c(s') = v_c(s')^2 + 2 b_c s'``, ``v_cap(s)^2 = min_{s' >= s} c(s') - 2 b_c s`` (a reverse running min).
+    Curvature is the heading's derivative on the grid, averaged over 3 m (polyline vertices carry it in steps)."""
+    grid = np.arange(0.0, float(s[-1]) + spacing, spacing)
+    if config.max_lateral_accel <= 0.0:
+        return np.full(len(grid), np.inf)
+    heading = np.interp(grid, s, path_headings(xy))
+    window = max(int(round(3.0 / spacing)), 1)
+    kappa = np.abs(np.gradient(heading, spacing))
+    kappa = np.convolve(kappa, np.ones(window) / window, mode="same")
+    kappa = np.maximum(kappa, 1e-4)
+    v_c = np.minimum(np.sqrt(config.max_lateral_accel / kappa), config.max_yaw_rate / kappa)
+    c = v_c**2 + 2.0 * config.curve_decel * grid
+    running = np.minimum.accumulate(c[::-1])[::-1]
+    return np.sqrt(np.maximum(running - 2.0 * config.curve_decel * grid, 0.0))
+
+
+def idm_progress(
+    scene: Scene, lanes: list[str], targets: np.ndarray, obstacles: Obstacles, config: AnchorConfig,
+    vehicle: VehicleParams,
+) -> np.ndarray:
+    """Arc length travelled (len(lanes), M, R+1) [m] from the ego by IDM on each lane's centreline with targets
+    (len(lanes), M) [m/s] against that lane's leader (``pdm_closed.generate_proposals``), capped by curvature."""
+    steps = min(config.idm_steps, config.reference_steps)
+    idm = replace(PDMClosedConfig(), accel_max=config.accel, decel_max=config.decel, trajectory_steps=steps,
+                  proposal_steps=min(config.horizon, steps), leading_agent_update_rate=config.idm_update_rate)
+    ego = scene.ego
+    length = max(float(np.max(targets)), ego.speed) * config.reference_steps * DT + 30.0
+    paths, caps = [], []
+    for lane_id in lanes:
+        xy, s = centerline_path(scene, lane_id, length)
+        paths.append(ProposalPath(xy, s, path_headings(xy), 0.0))
+        caps.append(curvature_speed_cap(xy, s, config))
+    grid = max(len(c) for c in caps)
+    cap = np.stack([np.pad(c, (0, grid - len(c)), mode="edge") for c in caps])
+    proposals = generate_proposals(scene, paths, targets, obstacles, idm, vehicle, speed_cap=cap)
+    travelled = proposals.progress - proposals.progress[:, :1]
+    # Beyond the IDM unroll the reference goes on at the last speed (only the tracker's look-ahead reads it).
+    extra = config.reference_steps - steps
+    tail = travelled[:, -1:] + proposals.speed[:, -1:] * DT * np.arange(1, extra + 1)
+    return np.concatenate([travelled, tail], axis=1).reshape(len(lanes), targets.shape[1], -1)
+
+
+def leader_obstacles(scene: Scene, config: AnchorConfig, vehicle: VehicleParams) -> Obstacles:
+    """Leader candidates for the IDM speed model: every agent under a constant-velocity forecast over
+    ``config.reference_steps`` (``pdm_closed.obstacles_from``)."""
+    state0 = state_from_ego(scene.ego)
+    forecast = ConstantVelocityPredictor().predict(scene, state0[None, None], config.reference_steps)
+    return obstacles_from(scene, forecast, vehicle)
+
+
 def candidate_paths(
     scene: Scene, config: AnchorConfig, here: str | None = None
 ) -> list[tuple[str, float, np.ndarray, np.ndarray, float]]:
@@ -114,7 +240,8 @@ def candidate_paths(
     here = current_lane(scene) if here is None else here
     lanes = [here, road.lanes[here].left, road.lanes[here].right]
     route_here, _ = road.nearest_lane(start[:2], ego.heading, candidates=scene.route.lane_ids)
-    lanes.append(route_here)
+    if not config.one_lane_at_a_time or route_here in lanes:
+        lanes.append(route_here)
     limit_here = road.lanes[here].speed_limit or config.fallback_speed_limit
     length = max(limit_here, ego.speed) * config.reference_steps * DT + 30.0
     out = []
@@ -126,8 +253,16 @@ def candidate_paths(
         xy, s = centerline_path(scene, lane_id, length)
         s_ego, _ = project_to_polyline(start[None, :2], xy, s)
         limit = road.lanes[lane_id].speed_limit or config.fallback_speed_limit
+        reach = _turn_distance(xy, s, float(s_ego[0]), config.join_max_heading_change)
+        used: list[float] = []
         for join_time in config.join_times:
-            s_join = float(s_ego[0]) + max(config.min_join_distance, ego.speed * join_time)
+            distance = max(config.min_join_distance, ego.speed * join_time)
+            if distance > reach:  # the lane turns before the join point: join before the turn
+                distance = max(reach, MIN_CAPPED_JOIN)
+            if any(abs(distance - d) < 1.0 for d in used):
+                continue  # capped joins collapse onto one path
+            used.append(distance)
+            s_join = float(s_ego[0]) + distance
             p_join, h_join = interpolate_polyline(xy, s, np.array([s_join]))
             curve = bezier_join(start, np.array([p_join[0, 0], p_join[0, 1], h_join[0]]))
             rest = xy[s > s_join + 0.5]
@@ -145,15 +280,28 @@ def generate_anchors(
     vehicle: VehicleParams,
     lqr: LQRConfig | None = None,
     here: str | None = None,
+    obstacles: Obstacles | None = None,
+    admissible_fn: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> AnchorSet:
     """Candidates from paths x speed profiles, tracked, scored by ``score_fn`` (states (1, C, T+1, 7)
     -> (1, C)), and reduced to ``config.num_anchors`` by farthest-point sampling. ``here`` is the
-    ego's current lane (computed when not given)."""
+    ego's current lane (computed when not given). ``obstacles`` (the leader candidates of a constant-velocity
+    forecast over ``reference_steps``, ``leader_obstacles``) serves ``speed_model="idm"`` (computed when not given);
+    ``admissible_fn`` (states (1, C, T+1, 7) -> (C,) bool) by ``admissible_first``."""
     ego = scene.ego
     paths = candidate_paths(scene, config, here)
     kappa = np.asarray(config.speed_fractions)
-    targets = np.concatenate([kappa * limit for *_, limit in paths])
-    _, s_all = speed_profile(ego.speed, targets, config.reference_steps, config.accel, config.decel)
+    if config.speed_model == "idm":
+        if obstacles is None:
+            obstacles = leader_obstacles(scene, config, vehicle)
+        lanes = list(dict.fromkeys(lane_id for lane_id, *_ in paths))
+        limits = {lane_id: limit for lane_id, *_, limit in paths}
+        travelled = idm_progress(scene, lanes, kappa[None] * np.array([[limits[lane] for lane in lanes]]).T,
+                                 obstacles, config, vehicle)
+        s_all = np.concatenate([travelled[lanes.index(lane_id)] for lane_id, *_ in paths])
+    else:
+        targets = np.concatenate([kappa * limit for *_, limit in paths])
+        _, s_all = speed_profile(ego.speed, targets, config.reference_steps, config.accel, config.decel)
     refs, labels, path_of = [], [], []
     for p, (lane_id, join_time, xy, s, _) in enumerate(paths):
         pos, heading = interpolate_polyline(xy, s, s_all[p * len(kappa) : (p + 1) * len(kappa)])
@@ -166,7 +314,12 @@ def generate_anchors(
     controls = np.clip(controls, u_min, u_max)
     states = rollout(state0, controls, vehicle)
     scores = score_fn(states[None])[0]
-    keep = farthest_point_sampling(states[:, 1:, :2], int(np.argmax(scores)), config.num_anchors)
+    pool = np.arange(len(scores))
+    if config.admissible_first and admissible_fn is not None:
+        admissible = np.flatnonzero(admissible_fn(states[None]))
+        pool = admissible if admissible.size else pool
+    first = int(pool[np.argmax(scores[pool])])
+    keep = farthest_point_sampling(states[:, 1:, :2], first, config.num_anchors, pool)
     return AnchorSet(
         states=states[keep],
         controls=controls[keep],
@@ -175,19 +328,28 @@ def generate_anchors(
         labels=tuple(labels[i] for i in keep),
         candidate_scores=scores,
         indices=keep,
+        lane_ids=tuple(paths[path_of[i]][0] for i in keep),
     )
 
 
-def farthest_point_sampling(xy: np.ndarray, first: int, num: int) -> np.ndarray:
+def farthest_point_sampling(xy: np.ndarray, first: int, num: int, pool: np.ndarray | None = None) -> np.ndarray:
     """Indices of ``num`` trajectories (C, T, 2) chosen greedily to maximise the distance to the
     already chosen ones, starting from ``first``. Distance = mean over t of ||p_t^i - p_t^j||.
-    Returns fewer than ``num`` only if there are fewer candidates."""
+    With ``pool`` (indices), candidates are drawn from the pool first and from the rest only once the pool
+    is used up. Returns fewer than ``num`` only if there are fewer candidates."""
     count = xy.shape[0]
     num = min(num, count)
     chosen = [first]
     nearest = np.linalg.norm(xy - xy[first], axis=-1).mean(axis=-1)
+    preferred = np.zeros(count, dtype=bool)
+    preferred[np.arange(count) if pool is None else pool] = True
     for _ in range(num - 1):
-        nxt = int(np.argmax(nearest))
+        taken = np.zeros(count, dtype=bool)
+        taken[chosen] = True
+        open_pool = preferred & ~taken
+        # Pool members first: the rest are ranked below every untaken pool member.
+        rank = np.where(open_pool, nearest, np.where(taken, -np.inf, -1.0 / (1.0 + nearest)))
+        nxt = int(np.argmax(rank))
         chosen.append(nxt)
         nearest = np.minimum(nearest, np.linalg.norm(xy - xy[nxt], axis=-1).mean(axis=-1))
     return np.asarray(chosen)

@@ -86,13 +86,15 @@ def refine(
     vehicle: VehicleParams,
     config: CEMConfig,
     rng: np.random.Generator,
+    initial_mean: np.ndarray | None = None,
 ) -> CEMResult:
     """Run trust-region iCEM for all N anchors at once.
 
     ``score_fn`` maps states (N, S, T+1, 7) to the score S (N, S), sample row n judged against
     anchor n's prediction; ``anchor_score`` (N,) is S of the anchors themselves (already computed by
     the caller; an anchor's objective is its score, its trust-region penalty being 0).
-    ``trust_weights`` (N,) are the lambda_i.
+    ``trust_weights`` (N,) are the lambda_i. ``initial_mean`` (N, T, 2) replaces mu^(0) = u^anc (iCEM's warm
+    start from the previous cycle's solution); the trust region and "best seen" still start at the anchor.
     """
     u_min, u_max = np.asarray(config.u_min), np.asarray(config.u_max)
     n_anchor, horizon, _ = anchor_controls.shape
@@ -105,7 +107,7 @@ def refine(
     best_x = anchor_states.copy()
     best_j = np.asarray(anchor_score, dtype=float).copy()
     anchor_j = best_j.copy()
-    mean = anchor_controls.copy()
+    mean = (anchor_controls if initial_mean is None else np.asarray(initial_mean, dtype=float)).copy()
     std = np.broadcast_to(config.rho * (u_max - u_min) / 2.0, mean.shape).copy()
     history = np.empty((config.iterations, n_anchor))
     rows = np.arange(n_anchor)

@@ -17,7 +17,9 @@ from interact.planning.anchors import AnchorConfig, AnchorSet, generate_anchors,
 from interact.planning.cem import CEMConfig, refine
 from interact.planning.paths import current_lane
 from interact.planning.pdm_closed import braking_fallback
+from interact.planning.pdm_closed import obstacles_from
 from interact.planning.result import PlanResult
+from interact.planning.safety import RearGapConfig, rear_gap_ok
 from interact.planning.score import (
     ScoreConfig,
     ScoreTerms,
@@ -61,11 +63,58 @@ class InteractConfig:
     parked car, alternating between plans that all score 0."""
     emergency_decel: float = 4.05
     """Deceleration [m/s^2] of that stop (PDM's ``min_long_accel = -4.05``)."""
+    strict_selection: bool = True
+    """Select among the refined plans, their anchors and the extra candidates (``brake_candidate``,
+    ``plan_consistency``) by tiers of the discrete PDM score of what the tracker will execute: no at-fault
+    collision, on the road, in direction, a safe rear gap (``rear_gap``) and TTC kept > the same without TTC >
+    any positive discrete score > the rest; within the best non-empty tier, argmax of the continuous score
+    (plus ``lane_hysteresis``). With the brake rule above changed to "every candidate collides at fault" (an
+    ego already off the road still steers back). Ours, PDM-Closed's precedent (it selects by the discrete
+    score); False is the paper's Eq. 11 (argmax of the continuous score of the refined plans)."""
+    execution_consistent: bool = True
+    """Judge each final candidate as the closed-loop tracker executes it (LQR + bicycle with actuator lags,
+    ``control.track(..., lags=True)``, from the current state) and return the reference that was judged.
+    Ours: the lag-free plan stopped 0.7 m closer to a leader than its tracked execution. The CEM samples
+    themselves are scored lag-free (tracking every sample would double the refinement's cost)."""
+    brake_candidate: bool = True
+    """Add a controlled stop at ``emergency_decel`` along the current lane to the final candidates (ours: a
+    stop that keeps clear is chosen before a plan that collides, without waiting for every plan to collide)."""
+    rear_gap: RearGapConfig | None = field(default_factory=RearGapConfig)
+    """Rear-gap check of lane-change candidates (``interact.planning.safety``); None disables it (ours)."""
+    plan_consistency: bool = True
+    """Keep state across the consecutive cycles of one run (reset when the timestep does not follow on, or by
+    ``reset()``): the previous plan, shifted by one step, is a final candidate, and the CEM instance whose
+    anchor follows the previous plan's lane starts from the previous refined controls shifted by one step
+    (iCEM's warm start, shift + repeat the last control). Ours: plans re-drawn from scratch switched target
+    lanes 19-22 times per failing run."""
+    lane_hysteresis: float = 0.03
+    """Bonus added to the selection key of candidates on the previous plan's lane (ours; with
+    ``plan_consistency``): a new lane has to be better by this much of the continuous score."""
+
+    @classmethod
+    def paper(cls) -> InteractConfig:
+        """The paper's literal algorithm (Sec. III): Eq. 1-2 anchors, lag-free plans, Eq. 11 selection, no brake,
+        no rear check, no memory between cycles."""
+        return cls(anchors=AnchorConfig.paper(), brake_when_inadmissible=False, strict_selection=False,
+                   execution_consistent=False, brake_candidate=False, rear_gap=None, plan_consistency=False,
+                   lane_hysteresis=0.0)
+
+
+@dataclass(frozen=True)
+class _Memory:
+    """What ``plan_consistency`` keeps from one cycle to the next: the cycle's timestep, the returned trajectory,
+    the lane its path follows, and the refined controls (T, 2) when a refined plan was selected."""
+
+    timestep: int
+    trajectory: Trajectory
+    lane_id: str | None
+    controls: np.ndarray | None
 
 
 class InteractPlanner:
     """``plan(scene) -> PlanResult``. The predictor is any ``Predictor`` (default constant velocity;
-    the learned anchor-conditioned model plugs in the same way)."""
+    the learned anchor-conditioned model plugs in the same way). With ``plan_consistency`` the planner keeps
+    the previous cycle (``_Memory``) while timesteps follow on; ``reset()`` forgets it (a new run)."""
 
     name = "interact"
 
@@ -75,6 +124,11 @@ class InteractPlanner:
         self.predictor = predictor if predictor is not None else ConstantVelocityPredictor()
         self.vehicle = vehicle
         self._cv = ConstantVelocityPredictor()
+        self._memory: _Memory | None = None
+
+    def reset(self) -> None:
+        """Forget the previous cycle (call between runs; a non-consecutive timestep does it too)."""
+        self._memory = None
 
     def plan(self, scene: Scene) -> PlanResult:
         if self.vehicle is not None:  # one vehicle for dynamics and scoring alike
@@ -82,8 +136,12 @@ class InteractPlanner:
         scene.validate()  # invalid input is the caller's error: raise InvalidSceneError
         vehicle = scene.vehicle
         t_start = time.perf_counter()
+        memory = self._memory
+        if memory is not None and memory.timestep + 1 != scene.timestep:
+            memory = None
+        self._memory = None
         try:
-            return self._plan(scene, vehicle, t_start)
+            return self._plan(scene, vehicle, t_start, memory)
         except Exception as exc:  # noqa: BLE001 - the planner must always return a feasible plan
             trajectory = braking_fallback(scene, vehicle, steps=self.config.output_steps)
             empty = np.zeros((0, self.config.anchors.horizon + 1, 7))
@@ -93,7 +151,7 @@ class InteractPlanner:
                 error=f"{type(exc).__name__}: {exc}",
             )
 
-    def _plan(self, scene: Scene, vehicle: VehicleParams, t_start: float) -> PlanResult:
+    def _plan(self, scene: Scene, vehicle: VehicleParams, t_start: float, memory: _Memory | None) -> PlanResult:
         cfg = self.config
         rng = np.random.default_rng([cfg.seed, scene.timestep])
         state0 = state_from_ego(scene.ego)
@@ -104,12 +162,14 @@ class InteractPlanner:
 
         # 1. Anchors, ranked against an ego-independent constant-velocity forecast.
         t = time.perf_counter()
-        cv = self._cv.predict(scene, state0[None, None], cfg.prediction_horizon, rng)
+        cv_steps = max(cfg.prediction_horizon, cfg.anchors.idm_steps)
+        cv = self._cv.predict(scene, state0[None, None], cv_steps, rng)
         rank_ctx = build_context(scene, cv, cfg.score)
         if cfg.use_anchors:
             anchors = generate_anchors(
                 scene, lambda x: self._terms(x, rank_ctx, norm).total, cfg.anchors, u_min, u_max, vehicle, cfg.lqr,
-                here,
+                here, obstacles=obstacles_from(scene, cv, vehicle),
+                admissible_fn=lambda x: score_discrete(x, rank_ctx, norm).multiplicative[0] >= 1.0,
             )
         else:
             anchors = hold_course_anchors(state0, cfg.anchors, vehicle)
@@ -127,9 +187,10 @@ class InteractPlanner:
         collides = anchor_terms.no_collision[:, 0] < 1.0
         weights = np.where(collides | (not cfg.use_anchors), 0.0, cfg.cem.trust_region_weight)
         if cfg.use_refinement:
+            start_u = warm_start(anchors, memory, cfg.anchors.horizon) if cfg.plan_consistency else None
             result = refine(
                 state0, anchors.controls, anchors.states, anchor_terms.total[:, 0],
-                lambda x: self._terms(x, ctx, norm).total, weights, vehicle, cfg.cem, rng,
+                lambda x: self._terms(x, ctx, norm).total, weights, vehicle, cfg.cem, rng, initial_mean=start_u,
             )
             refined, refined_u, history = result.states, result.controls, result.history
             samples_xy, elite_mask = result.samples_xy, result.elite_mask
@@ -138,19 +199,16 @@ class InteractPlanner:
             samples_xy = elite_mask = None
         timings["refinement"] = _ms(t)
 
-        # 4. Selection: argmax of each refined plan's score under its own anchor's prediction (Eq. 11).
+        # 4. Selection.
         t = time.perf_counter()
-        terms = self._terms(refined[:, None], ctx, norm)
-        total = terms.total[:, 0]
-        selected = int(np.argmax(total))
-        # Admissibility is judged by the discrete PDM score: the continuous surrogate is positive by design.
-        emergency = cfg.brake_when_inadmissible and not np.any(score_discrete(refined[:, None], ctx, norm).total > 0)
-        if emergency:
-            trajectory = braking_fallback(scene, vehicle, steps=cfg.output_steps, decel=cfg.emergency_decel,
-                                          lqr=cfg.lqr)
+        if cfg.strict_selection:
+            choice = self._select_strict(scene, state0, anchors, refined, refined_u, ctx, prediction, norm, here,
+                                         memory)
         else:
-            trajectory = extend_plan(refined[selected], refined_u[selected], anchors.paths[selected],
-                                     cfg.output_steps, vehicle, cfg.lqr)
+            choice = self._select_paper(scene, anchors, refined, refined_u, ctx, norm)
+        trajectory, selected, terms, emergency = choice.trajectory, choice.selected, choice.terms, choice.emergency
+        if cfg.plan_consistency:
+            self._memory = _Memory(scene.timestep, trajectory, choice.lane_id, choice.controls)
         timings["selection"] = _ms(t)
         timings["total"] = _ms(t_start)
 
@@ -161,14 +219,158 @@ class InteractPlanner:
             predictions=prediction, scores=scores, timings_ms=timings,
             extras={"anchor_labels": anchors.labels, "trust_weights": weights, "cem_history": history,
                     "progress_norm_m": norm, "num_candidates": len(anchors.candidate_scores),
-                    "emergency_brake": bool(emergency),
+                    "emergency_brake": bool(emergency), "selected_candidate": choice.kind,
                     "cem_samples_xy": samples_xy, "cem_elite_mask": elite_mask},
         )
+
+    def _select_paper(self, scene: Scene, anchors: AnchorSet, refined: np.ndarray, refined_u: np.ndarray,
+                      ctx: ScoringContext, norm: float) -> _Choice:
+        """Eq. 11: argmax of each refined plan's score under its own anchor's prediction; the optional brake when
+        no refined plan has a positive discrete score."""
+        cfg = self.config
+        terms = self._terms(refined[:, None], ctx, norm)
+        selected = int(np.argmax(terms.total[:, 0]))
+        # Admissibility is judged by the discrete PDM score: the continuous surrogate is positive by design.
+        emergency = cfg.brake_when_inadmissible and not np.any(score_discrete(refined[:, None], ctx, norm).total > 0)
+        if emergency:
+            trajectory = braking_fallback(scene, scene.vehicle, steps=cfg.output_steps, decel=cfg.emergency_decel,
+                                          lqr=cfg.lqr)
+        else:
+            trajectory = extend_plan(refined[selected], refined_u[selected], anchors.paths[selected],
+                                     cfg.output_steps, scene.vehicle, cfg.lqr)
+        return _Choice(trajectory, selected, terms, bool(emergency), "refined", _lane(anchors, selected),
+                       refined_u[selected])
+
+    def _select_strict(self, scene: Scene, state0: np.ndarray, anchors: AnchorSet, refined: np.ndarray,
+                       refined_u: np.ndarray, ctx: ScoringContext, prediction, norm: float, here: str,
+                       memory: _Memory | None) -> _Choice:
+        """Tiered selection by the discrete PDM score of the executed candidates (``InteractConfig.strict_selection``).
+
+        Candidates: the N refined plans (as extended 8 s references), their N anchors (their references), the
+        previous plan shifted by one step, and a controlled stop. Each is tracked from ``state0`` (with the
+        tracker's lags when ``execution_consistent``) and scored under the prediction of its own anchor (the
+        extra candidates under that of the anchor nearest to them)."""
+        cfg, vehicle = self.config, scene.vehicle
+        n, horizon, steps = len(refined), cfg.anchors.horizon, cfg.output_steps
+        plans = [extend_plan(refined[i], refined_u[i], anchors.paths[i], steps, vehicle, cfg.lqr) for i in range(n)]
+        plans += [reference_trajectory(anchors.references[i, : steps + 1]) for i in range(n)]
+        kinds = ["refined"] * n + ["anchor"] * n
+        lanes = [_lane(anchors, i) for i in range(n)] * 2
+        controls: list[np.ndarray | None] = [refined_u[i] for i in range(n)] + [None] * n
+        if memory is not None:
+            plans.append(shifted(memory.trajectory))
+            kinds.append("previous")
+            lanes.append(memory.lane_id)
+            controls.append(None)
+        if cfg.brake_candidate:
+            plans.append(braking_fallback(scene, vehicle, steps=steps, decel=cfg.emergency_decel, lqr=cfg.lqr))
+            kinds.append("brake")
+            lanes.append(here)
+            controls.append(None)
+        poses = np.stack([p.poses[: steps + 1] for p in plans])
+        if cfg.execution_consistent:
+            _, executed = track(state0, poses, vehicle, cfg.lqr, num_steps=horizon, lags=True)
+        else:  # the plans as planned: refined and anchor states lag-free, the extras tracked lag-free
+            _, executed = track(state0, poses, vehicle, cfg.lqr, num_steps=horizon)
+            executed[:n], executed[n: 2 * n] = refined, anchors.states
+        rows = np.concatenate([np.arange(n), np.arange(n),
+                               _nearest_rows(executed[2 * n:], anchors.states)]).astype(int)
+        count = len(plans)
+        # Score every candidate in every anchor row once (K x C batch), then read its own row.
+        grid = np.broadcast_to(executed[None], (n, *executed.shape))
+        discrete = score_discrete(grid, ctx, norm)
+        continuous = self._terms(grid, ctx, norm)
+        pick = (rows, np.arange(count))
+        admissible = discrete.multiplicative[pick] >= 1.0
+        if cfg.rear_gap is not None:
+            admissible &= rear_gap_ok(executed, rows, prediction, scene, vehicle, cfg.rear_gap)
+        tier = np.where(admissible, np.where(discrete.ttc[pick] >= 1.0, 3, 2),
+                        np.where(discrete.total[pick] > 0.0, 1, 0))
+        key = continuous.total[pick].copy()
+        if memory is not None and cfg.lane_hysteresis > 0.0:
+            key += cfg.lane_hysteresis * np.array([lane is not None and lane == memory.lane_id for lane in lanes])
+        best_tier = tier.max()
+        key = np.where(tier == best_tier, key, -np.inf)
+        chosen = int(np.argmax(key))
+        # Every candidate collides at fault under its prediction: stop (PDM's emergency brake). Being off the
+        # road does not trigger it: the continuous drivable-area term steers back instead.
+        emergency = bool(cfg.brake_when_inadmissible and np.all(discrete.no_collision[pick] <= 0.0))
+        if emergency and "brake" in kinds:
+            chosen = kinds.index("brake")
+        trajectory = plans[chosen]
+        if emergency and "brake" not in kinds:
+            trajectory = braking_fallback(scene, vehicle, steps=steps, decel=cfg.emergency_decel, lqr=cfg.lqr)
+        # The reported terms: each refined plan's executed candidate under its own prediction (as Eq. 11 reports).
+        terms = ScoreTerms(**{name: values[np.arange(n), np.arange(n)][:, None]
+                              for name, values in continuous.as_dict().items()})
+        selected = int(rows[chosen])
+        return _Choice(trajectory, selected, terms, emergency, kinds[chosen], lanes[chosen], controls[chosen])
 
     def _terms(self, states: np.ndarray, ctx: ScoringContext, norm: float) -> ScoreTerms:
         if self.config.continuous_score:
             return score_continuous(states, ctx, norm)
         return score_discrete(states, ctx, norm)
+
+
+@dataclass(frozen=True)
+class _Choice:
+    """The outcome of a selection: the returned trajectory, the anchor index it belongs to, the reported terms
+    (N, 1), whether the emergency brake fired, the kind of candidate (refined / anchor / previous / brake), its
+    lane and its refined controls (None unless refined)."""
+
+    trajectory: Trajectory
+    selected: int
+    terms: ScoreTerms
+    emergency: bool
+    kind: str
+    lane_id: str | None
+    controls: np.ndarray | None
+
+
+def _lane(anchors: AnchorSet, i: int) -> str | None:
+    return anchors.lane_ids[i] if anchors.lane_ids else None
+
+
+def _nearest_rows(states: np.ndarray, anchor_states: np.ndarray) -> np.ndarray:
+    """(C,) index of the anchor (N, T+1, 7) nearest to each candidate (C, T+1, 7) by mean position distance."""
+    if len(states) == 0:
+        return np.zeros(0, dtype=int)
+    d = np.linalg.norm(states[:, None, :, :2] - anchor_states[None, :, :, :2], axis=-1).mean(axis=-1)
+    return np.argmin(d, axis=1)
+
+
+def reference_trajectory(poses: np.ndarray) -> Trajectory:
+    """A ``Trajectory`` of reference poses (T+1, 3): speeds and accelerations by finite differences (the tracker
+    reads only the poses)."""
+    step = np.hypot(*np.diff(poses[:, :2], axis=0).T) / DT
+    speed = np.append(step, step[-1]) if len(step) else np.zeros(len(poses))
+    acceleration = np.append(0.0, np.diff(speed) / DT)
+    return Trajectory(poses=poses.copy(), speed=speed, acceleration=acceleration)
+
+
+def shifted(trajectory: Trajectory) -> Trajectory:
+    """The previous cycle's trajectory one step on: poses from index 1, the last step repeated ahead."""
+    poses = trajectory.poses
+    tail = poses[-1] + (poses[-1] - poses[-2])
+    out = np.concatenate([poses[1:], tail[None]])
+    speed = np.append(trajectory.speed[1:], trajectory.speed[-1])
+    acceleration = np.append(trajectory.acceleration[1:], trajectory.acceleration[-1])
+    return Trajectory(poses=out, speed=speed, acceleration=acceleration)
+
+
+def warm_start(anchors: AnchorSet, memory: _Memory | None, horizon: int) -> np.ndarray | None:
+    """iCEM's shift warm start: the CEM mean (N, T, 2) is each anchor's controls, except for the first anchor on
+    the previous plan's lane, which starts from the previous refined controls shifted by one step (the last
+    control repeated). None without a previous refined plan."""
+    if memory is None or memory.controls is None or memory.lane_id is None:
+        return None
+    matches = [i for i, lane in enumerate(anchors.lane_ids) if lane == memory.lane_id]
+    if not matches:
+        return None
+    mean = anchors.controls.copy()
+    prev = memory.controls[:horizon]
+    mean[matches[0]] = np.concatenate([prev[1:], prev[-1:]])
+    return mean
 
 
 def _ms(t: float) -> float:

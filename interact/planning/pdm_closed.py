@@ -40,8 +40,11 @@ Where this differs from tuplan_garage (each for a reason given at the code):
 * the IDM speed is clamped at 0 (the reference never asks the tracker to reverse);
 * the emergency stop is a bicycle rollout at -4.05 m/s^2 with the steering held, instead of PDM's straight
   poses spaced by a P-controller's "correcting velocity" that nuPlan's tracker then follows;
-* the centreline is cut ``path_length`` ahead of the ego instead of a 30-roadblock search window; scenes
-  carry no traffic lights, so there are no red-light pseudo-objects.
+* the centreline is cut ``path_length`` ahead of the ego instead of a 30-roadblock search window;
+* red lights (and amber ones the ego can still stop for comfortably) are thin static boxes at their stop lines,
+  added to the scene before step 1 (``interact.planning.signals.with_signal_stops``), instead of PDM's
+  connector-polygon pseudo-objects that only the leader search sees: the IDM stops behind them as behind any
+  stopped object, and the score counts running the line as hitting one.
 
 Statelessness: tuplan_garage builds the centreline and the proposal paths once, at iteration 0, and only
 refreshes the current lane's speed limit afterwards. This planner keeps no state between calls: every
@@ -64,6 +67,7 @@ from interact.core.types import AgentType, Scene, Trajectory, VehicleParams
 from interact.planning.paths import centerline_path, current_lane, offset_path, path_headings, sample_path
 from interact.planning.result import PlanResult
 from interact.planning.score import ScoreConfig, build_context, score_discrete
+from interact.planning.signals import with_signal_stops
 from interact.prediction.base import Prediction
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 
@@ -335,16 +339,24 @@ def generate_proposals(
     obstacles: Obstacles,
     config: PDMClosedConfig,
     vehicle: VehicleParams,
+    speed_cap: np.ndarray | None = None,
+    cap_spacing: float = 0.5,
 ) -> Proposals:
     """Unroll the IDM policies along every path for ``config.trajectory_steps`` (PDM ``PDMGenerator``).
 
     All K proposals are unrolled to the full 8 s at once: a proposal's continuation depends only on its
     own state, so this equals PDM's 4 s unroll followed by the extension of the selected one.
+
+    ``target_speeds`` (M,) [m/s] applies to every path, or (len(paths), M) gives each path its own. Not in
+    PDM (INTERACT's leader-aware anchors use both): ``speed_cap`` (len(paths), G) [m/s] caps the target speed
+    at arc length ``g * cap_spacing`` of each path (from its start, clamped to the grid), e.g. a curvature
+    limit; IDM then follows ``min(v_target, cap(s))``.
     """
     n, rate = config.trajectory_steps, config.leading_agent_update_rate
-    num_pol = len(target_speeds)
+    target_speeds = np.asarray(target_speeds, dtype=float)
+    num_pol = target_speeds.shape[-1]
     path_index = np.repeat(np.arange(len(paths)), num_pol)
-    v_target = np.tile(target_speeds, len(paths))
+    v_target = target_speeds.reshape(-1) if target_speeds.ndim == 2 else np.tile(target_speeds, len(paths))
     k_all = len(path_index)
     ego_xy = np.array([[scene.ego.x, scene.ego.y]])
     s_init = np.array([project_to_polyline(ego_xy, p.xy, p.s)[0][0] for p in paths])
@@ -396,7 +408,11 @@ def generate_proposals(
                 x_lead = np.where(found, s[:, t - 1] + dist[np.arange(k_all), nearest], x_lead)
                 v_lead = np.where(found, projected, 0.0)
                 l_rear = np.where(found, 0.0, l_rear)
-        acc = idm_acceleration(v[:, t - 1], x_lead - s[:, t - 1] - l_rear, v_lead, v_target, config)
+        v_goal = v_target
+        if speed_cap is not None:
+            cell = np.clip((s[:, t - 1] / cap_spacing).astype(int), 0, speed_cap.shape[1] - 1)
+            v_goal = np.maximum(np.minimum(v_target, speed_cap[path_index, cell]), 0.1)  # IDM needs v_goal > 0
+        acc = idm_acceleration(v[:, t - 1], x_lead - s[:, t - 1] - l_rear, v_lead, v_goal, config)
         v[:, t] = np.maximum(v[:, t - 1] + DT * acc, 0.0)  # PDM's Euler step does not clamp; we never reverse
         a[:, t - 1] = (v[:, t] - v[:, t - 1]) / DT
         s[:, t] = s[:, t - 1] + DT * v[:, t - 1]
@@ -491,6 +507,7 @@ class PDMClosedPlanner:
 
     def _plan(self, scene: Scene, vehicle: VehicleParams, t_start: float) -> PlanResult:
         cfg = self.config
+        scene = with_signal_stops(scene, vehicle)  # red lights are stopped objects (nuPlan / PDM)
         state0 = state_from_ego(scene.ego)
         timings: dict[str, float] = {}
 
