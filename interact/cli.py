@@ -243,6 +243,17 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _cmd_compare(args) -> int:
+    from interact.bench.compare import CompareError, compare, format_comparison
+
+    try:
+        result = compare(args.results_dirs, args.baseline, args.planner)
+    except CompareError as exc:
+        return _usage_error(str(exc))
+    print(json.dumps(_jsonable(result.to_json())) if args.json else format_comparison(result))
+    return 0
+
+
 def _cmd_scenarios_list(args) -> int:
     from interact.bench.scenario_tools import scenario_rows
 
@@ -439,6 +450,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="skip the scenarios already finished in --out")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=_cmd_bench)
+
+    p = sub.add_parser("compare", help="paired per-scenario score difference of a planner and a baseline, with "
+                       "a 95 % bootstrap interval, per suite")
+    p.add_argument("results_dirs", nargs="+", metavar="RESULTS_DIR",
+                   help="interact bench output folder(s); each planner's rows come from the first one that has it")
+    p.add_argument("--baseline", required=True, help="the planner compared against (e.g. pdm-closed)")
+    p.add_argument("--planner", default="interact", help="the planner compared (default: interact)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
+    p.set_defaults(func=_cmd_compare)
 
     p = sub.add_parser("import", help="import a recorded scene (CommonRoad XML, Argoverse 2) to a scene file")
     p.add_argument("source", choices=("commonroad", "av2"), help="the recording's format")

@@ -108,6 +108,22 @@ def test_sequential_writes_every_output_and_term(sequential):
     assert not (out / "tmp").exists()  # the scenario builds are cleaned up
 
 
+def test_rows_carry_the_plan_consistency_of_their_run_log_beside_an_unchanged_score(sequential):
+    from interact.bench.runner import PLAN_CONSISTENCY_COLUMNS
+    from interact.sim.metrics import cls_score, plan_consistency
+
+    out, summary = sequential
+    for row in read_results(out / "results.parquet"):
+        log = RunLog.load(out / "logs" / "pdm-closed" / row["scenario_id"])
+        consistency = plan_consistency(log)
+        assert (row[PLAN_CONSISTENCY_COLUMNS[0]], row[PLAN_CONSISTENCY_COLUMNS[1]]) == pytest.approx(
+            (consistency.mean_m, consistency.p95_m))
+        assert 0.0 <= consistency.mean_m <= consistency.p95_m < 2.0
+        assert row["score"] == pytest.approx(cls_score(log, lane_changes=True)["score"])
+    # No score term: not among the summary's term means.
+    assert not set(PLAN_CONSISTENCY_COLUMNS) & set(summary["planners"]["pdm-closed"]["terms"])
+
+
 def test_pool_matches_sequential(sequential, tmp_path):
     run_benchmark(workers=2, out_dir=tmp_path, **RUN)
     pooled = read_results(tmp_path / "results.parquet")

@@ -1,4 +1,5 @@
-"""The command line: plan, latency, demo, bench, scenarios and bench-sim, and clear errors for bad input."""
+"""The command line: plan, latency, demo, bench, scenarios and bench-sim, and clear errors for bad input
+(``compare``: tests/test_compare.py)."""
 
 import json
 import sys
@@ -110,6 +111,18 @@ def test_scenarios_list(capsys):
     assert all(s.id in text for specs in SUITES.values() for s in specs)
     assert main(["scenarios", "list", "--suite", "nope"]) == 2
     assert "unknown suite 'nope'" in capsys.readouterr().err
+
+
+def test_bench_runs_the_tune_suite_on_the_reserved_seeds(tmp_path, capsys):
+    from interact.bench.runner import read_results
+
+    out = tmp_path / "tune"
+    assert main(["bench", "--suite", "tune", "--planner", "idm", "--limit", "1", "--workers", "0", "--out",
+                 str(out)]) == 0
+    (row,) = read_results(out / "results.parquet")
+    assert (row["suite"], row["scenario_id"], row["seed"], row["status"]) == ("tune", SUITES["tune"][0].id, 2001, "ok")
+    assert "lane_changes_to_goal" in row and "plan_consistency_2s_m" not in row  # SUMO's driver has no plans
+    assert "tune" in capsys.readouterr().out
 
 
 def test_scenarios_export_round_trip(tmp_path, capsys):

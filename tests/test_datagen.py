@@ -39,6 +39,8 @@ def test_unknown_or_selection_suite_is_refused(tmp_path):
         generate(tmp_path, DatagenConfig(scenarios=1, suites=("smoke",)), progress=False)
     with pytest.raises(ValueError, match="nope"):
         generate(tmp_path, DatagenConfig(scenarios=1, suites=("nope",)), progress=False)
+    with pytest.raises(ValueError, match="tune"):  # the tuning seeds are no scenario type to re-seed
+        generate(tmp_path, DatagenConfig(scenarios=1, suites=("tune",)), progress=False)
 
 
 @pytest.fixture(scope="module")

@@ -372,3 +372,33 @@ def test_run_log_checks_shapes():
     with pytest.raises(ValueError, match="agents.x"):
         RunLog(map=ROAD, route=Route(()), ego=ego_run(10.0), agents=tracks({"x0": 1.0, "y0": 0.0}, steps=5),
                expert=ego_run(10.0))
+
+
+# ---------------------------------------------------------------------------------------------- plan consistency
+def test_plan_consistency_compares_the_executed_position_2s_after_each_plan():
+    ego = ego_run(10.0, steps=60)
+    k = 20
+    plan = np.full((61, 41, 2), np.nan, np.float32)
+    offset = np.linspace(0.0, 1.0, 61 - k)  # plan t's 2 s pose lies offset[t] m beside where the ego got to
+    for t in range(61 - k):
+        plan[t, :, 0] = ego[t, 0] + 10.0 * DT * np.arange(41)
+        plan[t, :, 1] = ego[t, 1]
+        plan[t, k, 1] += offset[t]
+    plan[5] = np.nan  # a step without a plan is left out
+    log = RunLog(map=ROAD, route=Route(lane_ids_along(SPEC, ROAD, 0)), ego=ego, agents=Tracks.empty(61),
+                 expert=ego, plan_xy=plan)
+    result = m.plan_consistency(log)
+    kept = np.delete(offset, 5)
+    assert result.steps == len(kept) == 40
+    assert result.mean_m == pytest.approx(kept.mean(), abs=1e-5)
+    assert result.p95_m == pytest.approx(np.percentile(kept, 95), abs=1e-5)
+    assert m.plan_consistency(log, horizon_s=1.0).mean_m == pytest.approx(0.0, abs=1e-5)
+    # Nothing to compare: no plans (an expert run), a run shorter than 2 s, plans shorter than 2 s.
+    assert m.plan_consistency(make_log(ego)) is None
+    short = ego_run(10.0, steps=15)
+    assert m.plan_consistency(RunLog(map=ROAD, route=log.route, ego=short, agents=Tracks.empty(16), expert=short,
+                                     plan_xy=plan[:16])) is None
+    assert m.plan_consistency(RunLog(map=ROAD, route=log.route, ego=ego, agents=Tracks.empty(61), expert=ego,
+                                     plan_xy=plan[:, :10])) is None
+    # A diagnostic only: the score of the run does not depend on the plans.
+    assert m.cls_score(log) == m.cls_score(make_log(ego))

@@ -24,16 +24,22 @@ from interact.sim.scenarios import (
     DENSITY_MAX_GAP,
     LANE_CHANGE_BEFORE,
     MIN_GAP,
+    SEED_BASE,
+    SELECTION_SUITES,
     SUITES,
+    TUNING_SEED_OFFSET,
+    TUNING_SEED_RANGE,
     make_run,
     parse_scenario_id,
     scenario_id,
     scenario_spec,
     spawn_traffic,
+    tuning_scenario_id,
+    tuning_scenario_ids,
 )
 from interact.sim.sumo_map import road_map_from_net
 
-ALL_SPECS = SUITES["lane-change"] + SUITES["smoke"]
+ALL_SPECS = SUITES["lane-change"] + SUITES["smoke"] + tuple(s for s in SUITES["tune"] if s.key.type == "lane-change")
 VEHICLE = VehicleParams()
 
 
@@ -59,14 +65,18 @@ def test_ids_round_trip():
 
 def test_lane_change_suite_spread():
     suite = SUITES["lane-change"]
-    assert len(suite) == 30 and len({s.id for s in suite}) == 30
+    assert len(suite) == 90 and len({s.id for s in suite}) == 90
+    assert [s.key.seed for s in suite] == list(range(1, 91))
     assert len({s.key.seed for s in ALL_SPECS}) == len(ALL_SPECS)
-    assert Counter(s.key.density for s in suite) == {"l": 10, "m": 10, "h": 10}
-    assert Counter(s.key.behaviour for s in suite) == {"a": 10, "c": 10, "m": 10}
+    assert Counter(s.key.density for s in suite) == {"l": 30, "m": 30, "h": 30}
     for d in "lmh":
         per = [s for s in suite if s.key.density == d]
-        assert Counter(s.key.goal_lanes for s in per) == {1: 5, 2: 5}
-        assert set(Counter(s.key.behaviour for s in per).values()) <= {3, 4}
+        assert Counter(s.key.goal_lanes for s in per) == {1: 15, 2: 15}
+        assert Counter(s.key.behaviour for s in per) == {"a": 10, "c": 10, "m": 10}
+    # The suites-3 layouts stay the first 30 (the same ids; version 4 re-draws their traffic), and so the demo's.
+    assert [s.id for s in suite[:30]] == [f"lane-change-d{'lmh'[n // 10]}-o{'acm'[n % 3]}-g{1 + n % 2}-s{n + 1}"
+                                          for n in range(30)]
+    assert [s.id for s in SUITES["demo"]] == [suite[i].id for i in (0, 1, 10, 11, 20, 21)]
     assert all(s.key.duration == 20.0 for s in suite)
     assert len(SUITES["smoke"]) == 3 and all(s.key.duration == 5.0 for s in SUITES["smoke"])
     for s in suite:
@@ -213,9 +223,9 @@ SPECIAL = ("merge", "unprotected-turn", "parked-vehicle", "jaywalker", "construc
 
 
 @pytest.mark.parametrize("suite", SPECIAL)
-def test_special_suites_have_ten_scenarios_with_parseable_ids(suite):
+def test_special_suites_have_thirty_scenarios_with_parseable_ids(suite):
     specs = SUITES[suite]
-    assert len(specs) == 10 and len({s.id for s in specs}) == 10
+    assert len(specs) == 30 and len({s.id for s in specs}) == 30
     for spec in specs:
         assert spec.key.type == suite and spec.key.duration == 15.0 and spec.steps == 150
         assert parse_scenario_id(spec.id) == spec.key and scenario_spec(spec.id) == spec
@@ -227,6 +237,33 @@ def test_special_suites_have_ten_scenarios_with_parseable_ids(suite):
     assert (len(specs[0].obstacle_ids) > 0) == (suite in ("parked-vehicle", "jaywalker", "construction"))
     with pytest.raises(ValueError, match="goal_lanes"):
         parse_scenario_id(f"{suite}-dl-oa-g{3}-s1")
+
+
+def test_tuning_seeds_are_reserved_and_the_tune_suite_lives_on_them():
+    tuning = {t: range(base + TUNING_SEED_OFFSET, base + TUNING_SEED_OFFSET + TUNING_SEED_RANGE)
+              for t, base in SEED_BASE.items()}
+    assert tuning["lane-change"] == range(2001, 2101) and tuning["nominal"] == range(2601, 2701)
+    reported = {s.key.seed for name, specs in SUITES.items() if name != "tune" for s in specs}
+    reserved = {seed for r in tuning.values() for seed in r}
+    assert len(reserved) == 700 and not reported & reserved
+    tune = SUITES["tune"]
+    assert "tune" in SELECTION_SUITES and [s.id for s in tune] == list(tuning_scenario_ids())
+    assert Counter(s.key.type for s in tune) == {"lane-change": 12, **dict.fromkeys(SPECIAL, 3)}
+    assert all(s.key.seed in tuning[s.key.type] for s in tune) and len({s.key.seed for s in tune}) == len(tune)
+    lanes = [s.key for s in tune if s.key.type == "lane-change"]
+    assert Counter(k.density for k in lanes) == {"l": 4, "m": 4, "h": 4}
+    assert Counter(k.behaviour for k in lanes) == {"a": 4, "c": 4, "m": 4}
+    assert Counter(k.goal_lanes for k in lanes) == {1: 6, 2: 6}
+    for kind in SPECIAL:
+        keys = [s.key for s in tune if s.key.type == kind]
+        assert {k.behaviour for k in keys} == {"a", "c", "m"}
+        assert {k.density for k in keys} == ({"m", "h"} if kind == "merge" else {"l", "m", "h"})
+    # A tuning scenario has the layout of the suite's scenario n, on its own seed.
+    assert tuning_scenario_id("lane-change", 4) == SUITES["lane-change"][4].id.replace("-s5", "-s2005")
+    assert scenario_spec(tuning_scenario_id("nominal", 99)).key.seed == 2700
+    for bad in (("lane-change", 100), ("lane-change", -1), ("smoke", 0)):
+        with pytest.raises(ValueError):
+            tuning_scenario_id(*bad)
 
 
 @pytest.mark.parametrize("suite", SPECIAL)

@@ -1,7 +1,7 @@
 """Training data for the learned predictor: multi-agent SUMO logs at 10 Hz (``interact datagen``).
 
-Each scenario is a suite scenario type (every type of ``interact.sim.scenarios.SUITES`` except the CI and demo
-selections) re-seeded with a seed from ``DATAGEN_SEED_BASE`` upwards, disjoint from every benchmark seed (the
+Each scenario is a suite scenario type (every type of ``interact.sim.scenarios.SUITES`` except the CI, demo and
+tuning selections) re-seeded with a seed from ``DATAGEN_SEED_BASE`` upwards, disjoint from every benchmark seed (the
 suites use seeds below 10 000; a test checks the disjointness). The ego drives in one of two ways, drawn per
 scenario:
 
@@ -40,14 +40,14 @@ from interact.planning.result import PlanResult
 from interact.prediction.smart.data import TrafficLog, map_polylines
 from interact.sim.engine import EgoDriver, closed_loop, expert_log
 from interact.sim.log import RunLog
-from interact.sim.scenarios import SUITE_VERSION, SUITES, ScenarioSpec, make_run, scenario_spec
+from interact.sim.scenarios import SELECTION_SUITES, SUITE_VERSION, SUITES, ScenarioSpec, make_run, scenario_spec
 from interact.sim.sumo_map import road_map_from_net
 
 DATAGEN_SEED_BASE = 500_000
 """First datagen seed; benchmark suites use seeds below this (checked by a test)."""
 DATAGEN_VERSION = 1
-EXCLUDED_SUITES = ("smoke", "demo")
-"""Selections of other suites' scenarios (CI and the demo), not scenario types of their own."""
+EXCLUDED_SUITES = SELECTION_SUITES
+"""Selections (CI, the demo, tuning), not scenario types of their own."""
 SCENARIO_TYPE_SUITES = tuple(name for name in SUITES if name not in EXCLUDED_SUITES)
 """Every suite that is a scenario type: the default of ``interact datagen`` and ``interact predict-eval``."""
 

@@ -12,8 +12,10 @@ reporting ``goal_reached`` beside the score. Outputs in ``out_dir``:
 * ``results.parquet``: one row per scenario x planner: id, suite, type, density, behaviour, seed, planner, mode, every
   metric term and the score, the planner's per-stage step timing (``timing_<stage>_{p50,p95,max}_ms``; stage
   ``wall`` is the wall time of the whole ``plan`` call), the simulation overhead, the worker's peak memory
-  (``worker_peak_rss_mb``), the fallback count, the status (``ok`` / ``failed``) and the error traceback. A failed
-  task scores 0 and its terms are null, never dropped.
+  (``worker_peak_rss_mb``), the fallback count, the plan consistency (``plan_consistency_2s_m`` and
+  ``plan_consistency_2s_p95_m``: ``interact.sim.metrics.plan_consistency``, a diagnostic, no score term; absent for
+  the expert run, which has no plans), the status (``ok`` / ``failed``) and the error traceback. A failed task scores
+  0 and its terms are null, never dropped.
 * ``summary.json``: per planner the mean score (failures count as 0) and per-term means (over the ok rows),
   overall and per suite, density and behaviour, plus the list of failures and the largest worker peak memory.
 * ``config.json``: the resolved planner configs, suites and ``SUITE_VERSION``, seeds, versions and hardware.
@@ -74,9 +76,12 @@ is one scenario, run in log replay (``interact.sim.replay``)."""
 
 IDENTITY_COLUMNS = ("scenario_id", "suite", "type", "density", "behaviour", "seed", "planner", "mode")
 """The columns that name a row; the remaining columns are metrics, measurements (``timing_*``, ``overhead_*``,
-``worker_*``), ``fallbacks``, ``status`` and ``error``."""
+``worker_*``), diagnostics (``plan_consistency_*``), ``fallbacks``, ``status`` and ``error``."""
+PLAN_CONSISTENCY_COLUMNS = ("plan_consistency_2s_m", "plan_consistency_2s_p95_m")
+"""The row's ``plan_consistency`` (mean, p95 [m]) at ``PLAN_CONSISTENCY_HORIZON_S`` = 2 s."""
 _NON_METRIC = (*IDENTITY_COLUMNS, "fallbacks", "status", "error")
 _TIMING_PREFIXES = ("timing_", "overhead_", "worker_")  # measured, not scored: they differ from run to run
+_DIAGNOSTIC_PREFIXES = ("plan_consistency_",)  # deterministic but no score term: kept out of the term means
 
 
 @dataclass(frozen=True)
@@ -170,7 +175,7 @@ def run_task(task: Task) -> dict[str, Any]:
     """Run one task (module docstring) and return its row; any exception becomes a failed row."""
     # Imported here so that a spawned worker pays for the engine only when it runs a task.
     from interact.sim.engine import closed_loop, expert_log
-    from interact.sim.metrics import cls_score
+    from interact.sim.metrics import PLAN_CONSISTENCY_HORIZON_S, cls_score, plan_consistency
     from interact.sim.replay import goal_reached, nonreactive_loop
 
     try:
@@ -196,8 +201,11 @@ def run_task(task: Task) -> dict[str, Any]:
         goal = goal_reached(log)  # recorded scenes: reported beside the score, not part of it
         if goal is not None:
             scores["goal_reached"] = goal.score
+        consistency = plan_consistency(log, PLAN_CONSISTENCY_HORIZON_S)
+        diagnostics = {} if consistency is None else dict(zip(PLAN_CONSISTENCY_COLUMNS,
+                                                              (consistency.mean_m, consistency.p95_m), strict=True))
         overhead = log.metadata.get("overhead_ms", {})
-        return {**_identity(task), **scores, **(planner.columns() if planner else {}),
+        return {**_identity(task), **scores, **diagnostics, **(planner.columns() if planner else {}),
                 **{f"overhead_{k}_ms": float(v) for k, v in overhead.items()},
                 "fallbacks": int(log.metadata.get("fallbacks", 0)), "status": OK, "error": None}
     except Exception:
@@ -247,7 +255,8 @@ def read_results(path: str | os.PathLike) -> list[dict[str, Any]]:
 
 def metric_columns(rows: Iterable[dict[str, Any]]) -> list[str]:
     """The metric columns (every term, ``multiplicative``, ``weighted`` and ``score``) of some rows."""
-    return [c for c in _columns(rows) if c not in _NON_METRIC and not c.startswith(_TIMING_PREFIXES)]
+    return [c for c in _columns(rows)
+            if c not in _NON_METRIC and not c.startswith(_TIMING_PREFIXES + _DIAGNOSTIC_PREFIXES)]
 
 
 def _aggregate(rows: list[dict[str, Any]], metrics: list[str]) -> dict[str, Any]:

@@ -8,6 +8,9 @@ time and agents; ``cls_score`` aggregates them::
     weights w_k:    ego_progress_along_expert_route 5, time_to_collision_within_bound 5, speed_limit_compliance 4,
                     ego_is_comfortable 2 (+ lane_changes_to_goal 4 on interPlan lane-change scenarios, §4.5)
 
+``plan_consistency`` (the executed position 2 s after each plan against that plan) is a diagnostic beside them,
+no term of the score.
+
 Geometry: the ego box is the vehicle's footprint around its centre (rear axle + ``rear_axle_to_center`` along the
 heading); corners in ``box_corners`` order FL, RL, RR, FR. Agent boxes are centred. Two boxes collide when their
 separating-axis overlap is positive (touching boxes, a measure-zero case, do not). Lane membership and the
@@ -555,6 +558,43 @@ def passes_obstacle(log: RunLog, obstacle_ids: tuple[str, ...]) -> MetricResult:
     far = float(obstacle.max()) - float(ego[0])
     gained = float(ego[1] - ego[0])
     return MetricResult(float(gained >= far), {"ego_progress_m": gained, "obstacle_progress_m": far})
+
+
+# ---------------------------------------------------------------------------------------------- plan consistency
+PLAN_CONSISTENCY_HORIZON_S = 2.0
+"""[s] how far after a plan ``plan_consistency`` compares the executed position with it (issue 11)."""
+
+
+@dataclass(frozen=True)
+class PlanConsistency:
+    """``plan_consistency`` of a run: mean and 95th percentile [m] of the per-step distance, over ``steps`` steps."""
+
+    mean_m: float
+    p95_m: float
+    steps: int
+
+
+def plan_consistency(log: RunLog, horizon_s: float = PLAN_CONSISTENCY_HORIZON_S) -> PlanConsistency | None:
+    """How far the executed run ends up from each step's plan ``horizon_s`` later (a diagnostic, no score term)::
+
+        e_t = || p_{t+k} - q_{t,k} ||_2 [m],   k = round(horizon_s / dt)
+
+    p_{t+k}: the executed rear-axle position (``RunLog.ego`` x, y) at step t + k; q_{t,k}: pose k of the plan
+    returned at step t (``RunLog.plan_xy[t, k]``). Over the steps t with t + k logged and q_{t,k} finite: the mean
+    and the 95th percentile of e_t. A planner whose plans are what the tracker executes, and which does not re-plan
+    elsewhere every cycle, keeps e_t small. None without plans (an expert run, a version-1 log) or without any such
+    step (a run shorter than k steps, plans shorter than k + 1 poses)."""
+    if log.plan_xy is None:
+        return None
+    k = int(round(horizon_s / log.dt))
+    n = log.num_steps - k
+    if n <= 0 or log.plan_xy.shape[1] <= k:
+        return None
+    error = np.hypot(*(log.ego[k:, :2] - log.plan_xy[:n, k].astype(float)).T)
+    error = error[np.isfinite(error)]  # steps without a plan are NaN rows
+    if error.size == 0:
+        return None
+    return PlanConsistency(float(error.mean()), float(np.percentile(error, 95)), int(error.size))
 
 
 # ---------------------------------------------------------------------------------------------- aggregate

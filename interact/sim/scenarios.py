@@ -37,6 +37,11 @@ safe-gap rule (reaction time ~ N(0.25, 0.05) s >= 0.1 s, braking 2 m/s^2) plus N
 lane's speed limit and at ``INSERTION_MARGIN`` times SUMO's Krauss safe speed behind the leader, so that SUMO
 inserts every vehicle in the first step with its drawn speed (SUMO delays an insertion that is not safe).
 
+Suites (``SUITES``): ``lane-change`` (90 scenarios, seeds 1-90), one suite of 30 per other type (seeds from
+``SPECIAL_SEED_BASE``), and the selections ``smoke`` (CI), ``demo`` and ``tune``. The seeds
+``SEED_BASE[type] + TUNING_SEED_OFFSET`` + 0..99 (2001-2700) are reserved for tuning: no reported suite uses them;
+``tune`` is a small suite on them (``tuning_scenario_ids``).
+
 Suite version: ``SUITE_VERSION``; bump it whenever a spec or the spawning changes, since results of different
 versions are not comparable.
 """
@@ -79,9 +84,12 @@ from interact.sim.network import (
 from interact.sim.objects import CONE_SIZE, Jaywalker, StaticObject
 from interact.sim.sumo_map import road_map_from_net
 
-SUITE_VERSION = 3
+SUITE_VERSION = 4
 """Version of the suites and the spawning rule (2: the six special / nominal types, traffic in several groups,
-runs end at the goal; 3: SUMO lane changes last 3 s instead of one step, ``engine.SUMO_OPTIONS``)."""
+runs end at the goal; 3: SUMO lane changes last 3 s instead of one step, ``engine.SUMO_OPTIONS``; 4: 90
+lane-change and 30 of every other type, the ``tune`` suite on the reserved ``TUNING_SEED_OFFSET`` seeds). The
+version seeds every draw (``spawn_traffic``, ``_seed_rng``), so a bump re-draws the traffic of every scenario, the
+ones whose ids it keeps included."""
 
 DENSITY_MAX_GAP = {"l": 100, "m": 50, "h": 33}
 """interPlan's upper bound D [m] of the bumper gaps ``randrange(10, D)`` per density (REFERENCE §4.4)."""
@@ -108,7 +116,10 @@ TYPE_GOAL_LANES = {t: (1, 2) if t == "lane-change" else (1,) if t == "merge" els
 """The goal-lane counts (``g<n>``) a type allows."""
 OBSTACLE_TYPES = ("parked-vehicle", "jaywalker", "construction")
 """Types scored with interPlan's "passes the obstacle" term."""
-SPECIAL_SUITE_SIZE = 10
+LANE_CHANGE_SUITE_SIZE = 90
+"""Scenarios of the ``lane-change`` suite, 30 per density: the 95 % interval of a paired score difference
+(``interact compare``) narrows with 1/sqrt(n), from about +-0.08 at 30 scenarios (issue 11) to +-0.05."""
+SPECIAL_SUITE_SIZE = 30
 """Scenarios per suite of the six 15 s types."""
 
 LANE_CHANGE_SPEED = 16.67
@@ -470,15 +481,27 @@ def scenario_spec(key: ScenarioKey | str) -> ScenarioSpec:
     return _BUILDERS[key.type](key)
 
 
-def _lane_change_suite() -> tuple[ScenarioSpec, ...]:
-    """10 scenarios per density; goal one / two lanes away alternating; behaviours cycle a, c, m over the whole
-    suite (10 each, 3-4 per density); seeds 1..30."""
-    specs = []
-    for n in range(30):
-        density = "lmh"[n // 10]
-        key = ScenarioKey("lane-change", density, "acm"[n % 3], 1 + n % 2, n + 1, TYPE_DEFAULT_DURATION["lane-change"])
-        specs.append(lane_change_spec(key))
-    return tuple(specs)
+LANE_CHANGE_BLOCK = 30
+"""Scenarios per block of the ``lane-change`` suite (``lane_change_key``)."""
+
+
+def lane_change_key(n: int, seed: int) -> ScenarioKey:
+    """Scenario ``n`` of a lane-change suite, with ``seed``. Blocks of ``LANE_CHANGE_BLOCK``: 10 per density (l, m,
+    h) in each block, goal one / two lanes away alternating; behaviours cycle a, c, m and start one later in each
+    block, so that three blocks hold 10 of each behaviour per density (a block alone holds 3-4)."""
+    block, m = divmod(n, LANE_CHANGE_BLOCK)
+    density = "lmh"[m * 3 // LANE_CHANGE_BLOCK]
+    return ScenarioKey("lane-change", density, "acm"[(n + block) % 3], 1 + n % 2, seed,
+                       TYPE_DEFAULT_DURATION["lane-change"])
+
+
+def special_key(kind: str, n: int, seed: int) -> ScenarioKey:
+    """Scenario ``n`` of a suite of the 15 s ``kind``, with ``seed``: densities cycle l, m, h (merge: m, h, into
+    dense traffic), behaviours a, c, m every three scenarios, so that nine consecutive ones meet every density and
+    behaviour."""
+    densities = "mh" if kind == "merge" else "lmh"
+    return ScenarioKey(kind, densities[n % len(densities)], "acm"[(n // 3) % 3], TYPE_GOAL_LANES[kind][0], seed,
+                       TYPE_DEFAULT_DURATION[kind])
 
 
 def _smoke_suite() -> tuple[ScenarioSpec, ...]:
@@ -490,28 +513,65 @@ def _smoke_suite() -> tuple[ScenarioSpec, ...]:
 
 SPECIAL_SEED_BASE = {"merge": 101, "unprotected-turn": 201, "parked-vehicle": 301, "jaywalker": 401,
                      "construction": 501, "nominal": 601}
-"""First seed of each 15 s suite (seeds differ across all suites)."""
+"""First seed of each 15 s suite (seeds differ across all suites); ``lane-change`` uses seeds 1-90, ``smoke``
+1001-1003."""
+SEED_BASE = {"lane-change": 1, **SPECIAL_SEED_BASE}
+"""First seed of each type's benchmark suite; each type owns the 100 seeds from there."""
+TUNING_SEED_OFFSET = 2000
+"""Seeds reserved for tuning: type ``t`` owns ``SEED_BASE[t] + TUNING_SEED_OFFSET`` and the 99 after it
+(lane-change 2001-2100, merge 2101-2200, ..., nominal 2601-2700). No reported suite uses them: tune on scenarios
+with these seeds (the ``tune`` suite, or any id that ``tuning_scenario_id`` gives), then report the suites, so
+that the reported scenarios are never the ones a setting was chosen on."""
+TUNING_SEED_RANGE = 100
+"""Seeds per type in the tuning range."""
+TUNE_LAYOUTS = {"lane-change": (0, 1, 2, 3, 10, 11, 12, 13, 20, 21, 22, 23), "merge": (0, 5, 8),
+                **dict.fromkeys(("unprotected-turn", "parked-vehicle", "jaywalker", "construction", "nominal"),
+                                (0, 4, 8))}
+"""Layout indices n (``tuning_scenario_id``) of the ``tune`` suite per type: 4 lane changes per density (goal one
+and two lanes away, 4 of each behaviour), and 3 of every other type that meet each behaviour and each density
+(merge: m, h, m)."""
 
 
-def _special_suite(kind: str) -> tuple[ScenarioSpec, ...]:
-    """``SPECIAL_SUITE_SIZE`` scenarios of ``kind``: densities cycle l, m, h (merge: m, h, into dense traffic),
-    behaviours a, c, m every three scenarios, so that every density meets every behaviour; consecutive seeds."""
-    densities = "mh" if kind == "merge" else "lmh"
-    goal = TYPE_GOAL_LANES[kind][0]
-    return tuple(_BUILDERS[kind](ScenarioKey(kind, densities[n % len(densities)], "acm"[(n // 3) % 3], goal,
-                                             SPECIAL_SEED_BASE[kind] + n, TYPE_DEFAULT_DURATION[kind]))
-                 for n in range(SPECIAL_SUITE_SIZE))
+def _key(kind: str, n: int, seed: int) -> ScenarioKey:
+    return lane_change_key(n, seed) if kind == "lane-change" else special_key(kind, n, seed)
 
 
-_LANE_CHANGE = _lane_change_suite()
+def tuning_scenario_id(kind: str, n: int) -> str:
+    """The id of tuning scenario ``n`` (0-99) of type ``kind``: the layout (density, behaviour, goal) of scenario
+    ``n`` of the type's suite (``lane_change_key`` / ``special_key``) on the reserved seed
+    ``SEED_BASE[kind] + TUNING_SEED_OFFSET + n``."""
+    if kind not in SEED_BASE:
+        raise ValueError(f"type {kind!r} is not one of {tuple(SEED_BASE)}")
+    if not 0 <= n < TUNING_SEED_RANGE:
+        raise ValueError(f"tuning scenario {n} must be in [0, {TUNING_SEED_RANGE})")
+    return scenario_id(_key(kind, n, SEED_BASE[kind] + TUNING_SEED_OFFSET + n))
+
+
+def tuning_scenario_ids(layouts: dict[str, tuple[int, ...]] | None = None) -> tuple[str, ...]:
+    """The tuning scenario ids of the layout indices ``layouts[kind]`` per type (default ``TUNE_LAYOUTS``: the
+    ``tune`` suite)."""
+    layouts = TUNE_LAYOUTS if layouts is None else layouts
+    return tuple(tuning_scenario_id(kind, n) for kind, indices in layouts.items() for n in indices)
+
+
+def _suite(kind: str, size: int) -> tuple[ScenarioSpec, ...]:
+    """The benchmark suite of ``kind``: ``size`` scenarios on consecutive seeds from ``SEED_BASE[kind]``."""
+    return tuple(_BUILDERS[kind](_key(kind, n, SEED_BASE[kind] + n)) for n in range(size))
+
+
+_LANE_CHANGE = _suite("lane-change", LANE_CHANGE_SUITE_SIZE)
 SUITES: dict[str, tuple[ScenarioSpec, ...]] = {
     "lane-change": _LANE_CHANGE,
-    **{kind: _special_suite(kind) for kind in SPECIAL_SEED_BASE},
+    **{kind: _suite(kind, SPECIAL_SUITE_SIZE) for kind in SPECIAL_SEED_BASE},
     "smoke": _smoke_suite(),
     # `interact demo`: two lane-change scenarios per density (one and two lanes to the goal), a few minutes.
     "demo": tuple(_LANE_CHANGE[i] for i in (0, 1, 10, 11, 20, 21)),
+    # Tuning only, never reported (TUNING_SEED_OFFSET): 12 lane changes and 3 of every other type.
+    "tune": tuple(scenario_spec(sid) for sid in tuning_scenario_ids()),
 }
 """Suite name -> its scenarios (``SUITE_VERSION``)."""
+SELECTION_SUITES = ("smoke", "demo", "tune")
+"""Suites that are selections (CI, the demo, tuning), not the benchmark suite of one scenario type."""
 
 
 # ---------------------------------------------------------------------------------------------- spawning
