@@ -100,8 +100,9 @@ def test_round_trip_keeps_the_history_length_of_no_agents(tmp_path: Path):
 
 def test_document_header():
     doc = scene_to_dict(_small_scene())
-    assert doc["format"] == FORMAT == "interact-scene" and doc["version"] == VERSION == 1
-    assert list(doc) == ["format", "version", "timestep", "metadata", "vehicle", "ego", "map", "agents", "route"]
+    assert doc["format"] == FORMAT == "interact-scene" and doc["version"] == VERSION == 2
+    assert list(doc) == ["format", "version", "timestep", "metadata", "vehicle", "ego", "map", "agents", "route",
+                         "signals"]
 
 
 # --------------------------------------------------------------------------------------------- invalid files
@@ -205,7 +206,7 @@ CASES = {
     "ego_not_object": (_set("ego", [0.0, 0.0]), "ego"),
     # header and structure
     "wrong_format": (_set("format", "nuplan-scene"), "format"),
-    "future_version": (_set("version", 2), "version"),
+    "future_version": (_set("version", 3), "version"),
     "version_as_string": (_set("version", "1"), "version"),
     "version_as_float": (_set("version", 1.0), "version"),
     "missing_format": (_delete("format"), "format"),

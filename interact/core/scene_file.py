@@ -4,6 +4,9 @@ JSON keeps the file readable and free of code execution, and Python's float repr
 float64 exactly, so ``Scene.load(Scene.save(s))`` reproduces ``s`` bit for bit. Arrays are nested
 lists. The reader is strict: every field is required, unknown fields are rejected, every value is
 type-checked, and every problem becomes one ``InvalidSceneError`` naming the field.
+
+The writer writes ``VERSION`` (2: traffic signals). The reader also reads version 1, the same document without
+``signals``, as a scene without signals.
 """
 
 from __future__ import annotations
@@ -18,14 +21,28 @@ import numpy as np
 
 from interact.core.errors import InvalidSceneError
 from interact.core.roadmap import Lane, LaneKind, RoadMap
-from interact.core.types import AGENT_TYPE_NAMES, Agents, AgentType, EgoState, Route, Scene, VehicleParams
+from interact.core.types import (
+    AGENT_TYPE_NAMES,
+    SIGNAL_STATES,
+    Agents,
+    AgentType,
+    EgoState,
+    Route,
+    Scene,
+    SignalState,
+    VehicleParams,
+)
 
 FORMAT = "interact-scene"
-VERSION = 1
+VERSION = 2
+"""The version the writer writes (1: the first format; 2: ``signals`` added)."""
+READ_VERSIONS = (1, 2)
+"""The versions the reader reads; a version-1 document is a scene without signals."""
 _TYPE_CODES = {name: t for t, name in AGENT_TYPE_NAMES.items()}
 _LANE_KINDS = {k.name.lower(): k for k in LaneKind}
 
-_TOP_KEYS = ("format", "version", "timestep", "metadata", "vehicle", "ego", "map", "agents", "route")
+_TOP_KEYS_V1 = ("format", "version", "timestep", "metadata", "vehicle", "ego", "map", "agents", "route")
+_TOP_KEYS = (*_TOP_KEYS_V1, "signals")
 _VEHICLE_KEYS = tuple(VehicleParams.__dataclass_fields__)
 _EGO_KEYS = tuple(EgoState.__dataclass_fields__)
 _MAP_KEYS = ("resolution", "metadata", "lanes", "areas", "crosswalks")
@@ -35,6 +52,7 @@ _LANE_KEYS = (
 _HISTORY_KEYS = ("x", "y", "heading", "vx", "vy")
 _AGENT_KEYS = ("ids", "types", "history_steps", "length", "width", *_HISTORY_KEYS, "valid")
 _ROUTE_KEYS = ("lane_ids", "goal_xy")
+_SIGNAL_KEYS = ("lane_id", "state", "stop_xy", "stop_heading")
 
 
 def map_to_dict(road: RoadMap) -> dict[str, Any]:
@@ -86,6 +104,11 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
             "lane_ids": list(scene.route.lane_ids),
             "goal_xy": None if scene.route.goal_xy is None else np.asarray(scene.route.goal_xy, float).tolist(),
         },
+        "signals": [
+            {"lane_id": sig.lane_id, "state": sig.state, "stop_xy": [float(v) for v in sig.stop_xy],
+             "stop_heading": float(sig.stop_heading)}
+            for sig in scene.signals
+        ],
     }
 
 
@@ -94,8 +117,8 @@ def _join(field: str, key: str) -> str:
     return f"{field}.{key}" if field else key
 
 
-def _object(doc: Any, field: str, keys: tuple[str, ...]) -> dict[str, Any]:
-    """``doc`` as a JSON object with exactly ``keys`` (all required, nothing else)."""
+def _object(doc: Any, field: str, keys: tuple[str, ...], version: int = VERSION) -> dict[str, Any]:
+    """``doc`` as a JSON object with exactly ``keys`` (all required, nothing else) of document ``version``."""
     if not isinstance(doc, dict):
         raise InvalidSceneError(field or "document", type(doc).__name__, "must be a JSON object")
     for key in keys:
@@ -103,7 +126,7 @@ def _object(doc: Any, field: str, keys: tuple[str, ...]) -> dict[str, Any]:
             raise InvalidSceneError(_join(field, key), None, "missing")
     extra = [k for k in doc if k not in keys]
     if extra:
-        raise InvalidSceneError(_join(field, str(extra[0])), doc[extra[0]], f"unknown field in version {VERSION}")
+        raise InvalidSceneError(_join(field, str(extra[0])), doc[extra[0]], f"unknown field in version {version}")
     return doc
 
 
@@ -236,6 +259,23 @@ def _agents(adoc: Any) -> Agents:
     )
 
 
+def _signals(value: Any) -> tuple[SignalState, ...]:
+    out = []
+    for i, sdoc in enumerate(_list(value, "signals")):
+        f = f"signals[{i}]"
+        sdoc = _object(sdoc, f, _SIGNAL_KEYS)
+        state = sdoc["state"]
+        if not isinstance(state, str) or state not in SIGNAL_STATES:
+            raise InvalidSceneError(f"{f}.state", state, f"unknown signal state (known: {list(SIGNAL_STATES)})")
+        xy = _array(sdoc["stop_xy"], f"{f}.stop_xy")
+        if xy.shape != (2,):
+            raise InvalidSceneError(f"{f}.stop_xy", sdoc["stop_xy"], "must be [x, y]")
+        out.append(SignalState(lane_id=_string(sdoc["lane_id"], f"{f}.lane_id"), state=state,
+                               stop_xy=(float(xy[0]), float(xy[1])),
+                               stop_heading=_number(sdoc["stop_heading"], f"{f}.stop_heading")))
+    return tuple(out)
+
+
 def scene_from_dict(doc: Any) -> Scene:
     """Build and validate a scene from its JSON document; any problem raises ``InvalidSceneError``."""
     try:
@@ -257,11 +297,12 @@ def _scene_from_dict(doc: Any) -> Scene:
         raise InvalidSceneError("format", doc["format"], f"not an {FORMAT} document")
     if "version" not in doc:
         raise InvalidSceneError("version", None, "missing")
-    if type(doc["version"]) is not int or doc["version"] != VERSION:
-        raise InvalidSceneError(
-            "version", doc["version"], f"unsupported {FORMAT} version (this build reads version {VERSION} only)"
-        )
-    doc = _object(doc, "", _TOP_KEYS)
+    version = doc["version"]
+    if type(version) is not int or version not in READ_VERSIONS:
+        readable = " or ".join(map(str, READ_VERSIONS))
+        reason = f"unsupported {FORMAT} version (this build reads version {readable})"
+        raise InvalidSceneError("version", version, reason)
+    doc = _object(doc, "", _TOP_KEYS if version >= 2 else _TOP_KEYS_V1, version)
     vdoc = _object(doc["vehicle"], "vehicle", _VEHICLE_KEYS)
     edoc = _object(doc["ego"], "ego", _EGO_KEYS)
     rdoc = _object(doc["route"], "route", _ROUTE_KEYS)
@@ -277,6 +318,7 @@ def _scene_from_dict(doc: Any) -> Scene:
         vehicle=VehicleParams(**{k: _number(vdoc[k], f"vehicle.{k}") for k in _VEHICLE_KEYS}),
         timestep=_integer(doc["timestep"], "timestep"),
         metadata=_metadata(doc["metadata"], "metadata"),
+        signals=_signals(doc["signals"]) if version >= 2 else (),
     )
     return scene.validate()
 

@@ -1,4 +1,4 @@
-"""The core vocabulary: vehicle parameters, ego state, agents, route, scene, trajectory.
+"""The core vocabulary: vehicle parameters, ego state, agents, route, traffic signals, scene, trajectory.
 
 Frames: everything is in the scene's single world frame (the map's). The ego pose is its rear
 axle (nuPlan / PDM convention); agent boxes are centred on their geometric centre. Time is an
@@ -150,9 +150,33 @@ class Route:
     goal_xy: np.ndarray | None = None
 
 
+SIGNAL_STATES = ("red", "amber", "green", "unknown")
+"""Traffic-signal states: ``"red"`` (stop), ``"amber"`` (stop if still possible), ``"green"`` (go; yielding, as
+for a permissive left turn, is not encoded), ``"unknown"`` (no usable signal: off, blinking, not observed)."""
+
+
+@dataclass(frozen=True)
+class SignalState:
+    """The traffic signal of one controlled lane at the current step.
+
+    ``lane_id`` is the map lane whose entry the signal controls: in SUMO (and nuPlan) a junction connector, one
+    per link, so that each (incoming, outgoing) lane pair has its own state (a turn may be green while the
+    straight on is red). ``stop_xy`` [m] is the stop line's centre, where a vehicle waiting at the signal puts its
+    front bumper (the end of the incoming lane); ``stop_heading`` [rad] the direction of travel across it.
+    """
+
+    lane_id: str
+    state: str
+    """One of ``SIGNAL_STATES``."""
+    stop_xy: tuple[float, float]
+    """Stop-line centre x, y [m], world frame."""
+    stop_heading: float
+    """Driving direction at the stop line [rad], CCW from +x."""
+
+
 @dataclass(frozen=True)
 class Scene:
-    """Everything a planner sees at one step: map, ego, agents, route, time and metadata."""
+    """Everything a planner sees at one step: map, ego, agents, route, traffic signals, time and metadata."""
 
     map: RoadMap
     ego: EgoState
@@ -162,6 +186,8 @@ class Scene:
     timestep: int = 0
     """Integer step index of the current time (time = timestep * DT)."""
     metadata: dict[str, Any] = field(default_factory=dict)
+    signals: tuple[SignalState, ...] = ()
+    """Traffic signals of the controlled lanes, at most one per lane (none: the source has no signals)."""
 
     @property
     def time_s(self) -> float:

@@ -13,7 +13,7 @@ import numpy as np
 
 from interact.core.errors import InvalidSceneError
 from interact.core.roadmap import LaneKind, RoadMap
-from interact.core.types import AgentType, Scene
+from interact.core.types import SIGNAL_STATES, AgentType, Scene, SignalState
 
 MAX_EGO_LANE_DISTANCE = 10.0
 """The ego's rear axle must lie within this distance [m] of the drivable area; farther means the map and
@@ -173,3 +173,25 @@ def validate_scene(scene: Scene) -> None:
         if g.shape != (2,):
             raise InvalidSceneError("route.goal_xy", g.shape, "must have shape (2,)")
         _finite("route.goal_xy", g)
+    _validate_signals(scene)
+
+
+def _validate_signals(scene: Scene) -> None:
+    """One ``SignalState`` per controlled lane of the map, a known state, a finite stop line."""
+    seen: set[str] = set()
+    for i, sig in enumerate(scene.signals):
+        f = f"signals[{i}]"
+        if not isinstance(sig, SignalState):
+            raise InvalidSceneError(f, type(sig).__name__, "must be a SignalState")
+        if sig.lane_id not in scene.map.lanes:
+            raise InvalidSceneError(f"{f}.lane_id", sig.lane_id, "unknown lane id")
+        if sig.lane_id in seen:
+            raise InvalidSceneError(f"{f}.lane_id", sig.lane_id, "a second signal for this lane")
+        seen.add(sig.lane_id)
+        if sig.state not in SIGNAL_STATES:
+            raise InvalidSceneError(f"{f}.state", sig.state, f"unknown signal state (known: {list(SIGNAL_STATES)})")
+        xy = np.asarray(sig.stop_xy, dtype=float)
+        if xy.shape != (2,):
+            raise InvalidSceneError(f"{f}.stop_xy", xy.shape, "must have shape (2,)")
+        _finite(f"{f}.stop_xy", xy)
+        _angle(f"{f}.stop_heading", sig.stop_heading)

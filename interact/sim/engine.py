@@ -62,13 +62,14 @@ from interact.core.dynamics import STATE_DIM, StateIndex, center_xy, state_from_
 from interact.core.geometry import interpolate_polyline, polyline_arclength, wrap_angle
 from interact.core.roadmap import RoadMap
 from interact.core.timing import DT
-from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
+from interact.core.types import Agents, AgentType, EgoState, Route, Scene, SignalState, VehicleParams
 from interact.planning.result import Planner
 from interact.sim.behaviours import apply_behaviours, behaviour_modes
 from interact.sim.goal import Goal
 from interact.sim.log import RunLog, Tracks
 from interact.sim.objects import Jaywalker, SceneObjects, StaticObject
 from interact.sim.sumo_map import road_map_from_net
+from interact.sim.traffic_lights import SignalReader
 
 HISTORY_STEPS = 21
 """Agent history in a scene: 2 s at DT, the current step included."""
@@ -607,11 +608,13 @@ class PlannerDriver:
         self._overhead_s: list[float] = []
         self._planning_s = 0.0
 
-    def step(self, state: np.ndarray, agents: Agents, timestep: int) -> np.ndarray:
-        """Plan on the scene with the ego at rear-axle ``state`` (7,), ``agents`` (their history) and ``timestep``;
-        return the ego's state (7,) one DT later."""
+    def step(self, state: np.ndarray, agents: Agents, timestep: int,
+             signals: tuple[SignalState, ...] = ()) -> np.ndarray:
+        """Plan on the scene with the ego at rear-axle ``state`` (7,), ``agents`` (their history), ``timestep`` and
+        the traffic ``signals`` of that step (none: a recording without signals); return the ego's state (7,) one
+        DT later."""
         scene = Scene(self.road, EgoState(*(float(v) for v in state)), agents, self.route, self.vehicle,
-                      timestep=timestep)
+                      timestep=timestep, signals=signals)
         t0 = time.perf_counter()
         result = self.planner.plan(scene)
         self._planning_s = time.perf_counter() - t0
@@ -650,7 +653,7 @@ def closed_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None = None
     """Run ``planner`` in closed loop on ``run`` (reactive: SUMO's drivers react to the ego) -> ``RunLog``.
 
     Step 0 is the state after SUMO's insertion step. Each of the ``run.steps`` steps: scene (map, ego,
-    ``HISTORY_STEPS`` of agent history, route) -> ``planner.plan`` -> one step of ``control.track`` with
+    ``HISTORY_STEPS`` of agent history, route, signals) -> ``planner.plan`` -> one step of ``control.track`` with
     actuator lags on the planned poses -> ``place_ego`` -> SUMO step. The run ends early when the ego reaches its
     goal (``metadata['goal_reached_step']``; the expert run ends there too) or leaves the network. ``expert``:
     ``RunLog.expert`` is ``expert_run`` (else the ego's own states, for tests that do
@@ -672,12 +675,13 @@ def closed_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None = None
             engine.add_vehicle(spec)
         engine.add_objects(objects)
         engine.add_ego(route_edges(run.route_lanes, run.ego_start.lane_id), state, run.vehicle)
+        signals = SignalReader(engine.traci, road)
         boxes = engine.step()
         for t in range(run.steps):
             t0 = time.perf_counter()
             history.push(boxes)
             recorder.push(boxes)
-            state = driver.step(state, history.agents(), t)
+            state = driver.step(state, history.agents(), t, signals.read())
             engine.place_ego(state, run.vehicle)
             # Cautious agents yield to the ego's swept path before SUMO moves them (interPlan's behaviours).
             apply_behaviours(engine.traci, state, run.vehicle, boxes, modes, DT)
