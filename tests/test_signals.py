@@ -183,12 +183,17 @@ def _front_x(poses: np.ndarray) -> np.ndarray:
     return poses[..., 0] + FRONT * np.cos(poses[..., 2])
 
 
-def test_pdm_closed_plans_to_stop_behind_a_red_line():
-    scene = _scene("red", front_to_line=40.0, speed=10.0)
+@pytest.mark.parametrize("front_to_line", [40.0, 80.0])  # 80 m: beyond PDM's 50 m object radius
+def test_pdm_closed_plans_to_stop_behind_a_red_line(front_to_line):
+    scene = _scene("red", front_to_line=front_to_line, speed=10.0)
     result = PDMClosedPlanner().plan(scene)
     front = _front_x(result.trajectory.poses)
-    assert front.max() < LINE_X and result.trajectory.speed[-1] < 0.5
+    assert front.max() < LINE_X
+    assert result.trajectory.speed[-1] < (0.5 if front_to_line < 50.0 else 4.0)  # the far one: still braking at 8 s
     assert result.predictions.xy.shape[1] == 1  # the planner's scene holds the stop-line box
+    green = PDMClosedPlanner().plan(dataclasses.replace(scene, signals=(
+        dataclasses.replace(scene.signals[0], state="green"),)))
+    assert _front_x(green.trajectory.poses).max() > LINE_X
 
 
 def test_pdm_closed_stops_at_a_red_line_in_closed_loop_and_drives_on_green():

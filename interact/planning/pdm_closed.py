@@ -44,7 +44,8 @@ Where this differs from tuplan_garage (each for a reason given at the code):
 * red lights (and amber ones the ego can still stop for comfortably) are thin static boxes at their stop lines,
   added to the scene before step 1 (``interact.planning.signals.with_signal_stops``), instead of PDM's
   connector-polygon pseudo-objects that only the leader search sees: the IDM stops behind them as behind any
-  stopped object, and the score counts running the line as hitting one.
+  stopped object, and the score counts running the line as hitting one. Like PDM's red lights they are not
+  tracked objects, so ``map_radius`` and the object caps do not apply to them (``forecast``).
 
 Statelessness: tuplan_garage builds the centreline and the proposal paths once, at iteration 0, and only
 refreshes the current lane's speed limit afterwards. This planner keeps no state between calls: every
@@ -67,7 +68,7 @@ from interact.core.types import AgentType, Scene, Trajectory, VehicleParams
 from interact.planning.paths import centerline_path, current_lane, offset_path, path_headings, sample_path
 from interact.planning.result import PlanResult
 from interact.planning.score import ScoreConfig, build_context, score_discrete
-from interact.planning.signals import with_signal_stops
+from interact.planning.signals import is_signal_agent, with_signal_stops
 from interact.prediction.base import Prediction
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 
@@ -195,14 +196,17 @@ class Proposals:
 
 def forecast(scene: Scene, config: PDMClosedConfig, vehicle: VehicleParams) -> Prediction:
     """Constant-velocity forecast (1, A, F+1) over ``config.forecast_steps``; objects beyond
-    ``map_radius`` of the ego centre or beyond the per-type nearest-first caps are marked invalid."""
+    ``map_radius`` of the ego centre or beyond the per-type nearest-first caps are marked invalid. Stop-line boxes
+    (``signals.with_signal_stops``) are kept at any distance and outside the caps: PDM's observation adds every red
+    on-route connector, and only tracked objects are limited (``PDMObservation.update``)."""
     state0 = state_from_ego(scene.ego)
     pred = ConstantVelocityPredictor().predict(scene, state0[None, None], config.forecast_steps)
     agents = scene.agents
     dist = np.hypot(*(agents.current_xy() - center_xy(state0, vehicle)).T)
-    keep = agents.valid[:, -1] & (dist <= config.map_radius)
+    stop_line = is_signal_agent(agents.ids)
+    keep = agents.valid[:, -1] & ((dist <= config.map_radius) | stop_line)
     for agent_type, cap in config.max_objects:
-        idx = np.flatnonzero(keep & (agents.types == agent_type))
+        idx = np.flatnonzero(keep & (agents.types == agent_type) & ~stop_line)
         keep[idx[np.argsort(dist[idx], kind="stable")[cap:]]] = False
     return Prediction(pred.xy, pred.heading, pred.velocity, pred.valid & keep[None, :, None], pred.dt)
 

@@ -41,6 +41,11 @@ SIGNAL_AGENT_PREFIX = "signal:"
 """Id prefix of the stop-line pseudo-agents: ``"signal:" + lane_id`` of the controlled lane."""
 
 
+def is_signal_agent(ids: tuple[str, ...]) -> np.ndarray:
+    """(A,) bool: which of the agent ``ids`` are stop-line boxes of ``with_signal_stops``."""
+    return np.array([i.startswith(SIGNAL_AGENT_PREFIX) for i in ids], dtype=bool)
+
+
 @dataclass(frozen=True)
 class SignalStopConfig:
     """When a signal is a stop line (module docstring)."""
