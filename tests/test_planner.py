@@ -33,8 +33,10 @@ def _feasible(traj, scene):
     np.testing.assert_allclose(step, traj.speed[:-1] * 0.1, atol=1e-6)  # bicycle: ds = v dt
 
 
-def test_reference_scene_plan_contract(reference):
-    result = InteractPlanner(FAST).plan(reference)
+@pytest.mark.parametrize("paper", [False, True], ids=["default", "paper"])
+def test_reference_scene_plan_contract(reference, paper):
+    cfg = replace(InteractConfig.paper(), cem=FAST.cem) if paper else FAST
+    result = InteractPlanner(cfg).plan(reference)
     assert not result.fell_back, result.error
     _feasible(result.trajectory, reference)
     n = FAST.anchors.num_anchors
@@ -43,7 +45,11 @@ def test_reference_scene_plan_contract(reference):
     for key in ("total", "no_collision", "drivable_area", "driving_direction", "progress", "ttc", "comfort"):
         assert result.scores[key].shape == (n,)
     assert set(result.timings_ms) >= {"anchors", "prediction", "refinement", "selection", "total"}
-    assert result.selected == int(np.argmax(result.scores["total"]))
+    if paper:  # Eq. 11; the default selects by tiers of the executed candidates (test_planner_closed_loop.py)
+        assert result.selected == int(np.argmax(result.scores["total"]))
+    else:
+        kinds = [kind for kind, *_ in result.extras["candidates"]]
+        assert result.extras["selected_candidate"] in kinds and 0 <= result.selected < n
     # Refinement never makes an anchor worse under its own prediction.
     assert np.all(result.scores["total"] >= result.scores["anchor_total"] - 1e-9)
 

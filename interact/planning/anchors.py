@@ -93,6 +93,9 @@ class AnchorConfig:
     idm_update_rate: int = 4
     """Steps between leader searches of the IDM unroll (ours: 0.4 s, half PDM's rate of 2 steps, for latency;
     the leader is searched at the first step either way)."""
+    idm_brake_limit: float = 6.0
+    """Hardest IDM deceleration [m/s^2] (ours: PDM clips at b = 3 m/s^2, which cannot follow a leader braking
+    at 5; 6 is the CEM's bound). b stays ``decel`` in IDM's desired gap, so normal following is unchanged."""
     one_lane_at_a_time: bool = True
     """Drop the route lane beside the ego as a path unless it is the ego's lane or a neighbour (ours)."""
     admissible_first: bool = True
@@ -203,7 +206,8 @@ def idm_progress(
     (len(lanes), M) [m/s] against that lane's leader (``pdm_closed.generate_proposals``), capped by curvature."""
     steps = min(config.idm_steps, config.reference_steps)
     idm = replace(PDMClosedConfig(), accel_max=config.accel, decel_max=config.decel, trajectory_steps=steps,
-                  proposal_steps=min(config.horizon, steps), leading_agent_update_rate=config.idm_update_rate)
+                  proposal_steps=min(config.horizon, steps), leading_agent_update_rate=config.idm_update_rate,
+                  brake_limit=config.idm_brake_limit)
     ego = scene.ego
     length = max(float(np.max(targets)), ego.speed) * config.reference_steps * DT + 30.0
     paths, caps = [], []

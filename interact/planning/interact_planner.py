@@ -16,8 +16,7 @@ from interact.core.types import Scene, Trajectory, VehicleParams
 from interact.planning.anchors import AnchorConfig, AnchorSet, generate_anchors, speed_profile
 from interact.planning.cem import CEMConfig, refine
 from interact.planning.paths import current_lane
-from interact.planning.pdm_closed import braking_fallback
-from interact.planning.pdm_closed import obstacles_from
+from interact.planning.pdm_closed import braking_fallback, obstacles_from
 from interact.planning.result import PlanResult
 from interact.planning.safety import RearGapConfig, rear_gap_ok
 from interact.planning.score import (
@@ -25,6 +24,7 @@ from interact.planning.score import (
     ScoreTerms,
     ScoringContext,
     build_context,
+    comfort_discrete,
     score_continuous,
     score_discrete,
 )
@@ -67,10 +67,11 @@ class InteractConfig:
     """Select among the refined plans, their anchors and the extra candidates (``brake_candidate``,
     ``plan_consistency``) by tiers of the discrete PDM score of what the tracker will execute: no at-fault
     collision, on the road, in direction, a safe rear gap (``rear_gap``) and TTC kept > the same without TTC >
-    any positive discrete score > the rest; within the best non-empty tier, argmax of the continuous score
-    (plus ``lane_hysteresis``). With the brake rule above changed to "every candidate collides at fault" (an
-    ego already off the road still steers back). Ours, PDM-Closed's precedent (it selects by the discrete
-    score); False is the paper's Eq. 11 (argmax of the continuous score of the refined plans)."""
+    any positive discrete score > the rest; within the best non-empty tier, argmax of the continuous score plus
+    the bonuses below (``goal_lane_bonus``, ``lane_hysteresis``, ``previous_bonus``, ``discomfort_penalty``).
+    The brake rule above becomes "every candidate collides at fault" (an ego already off the road steers back).
+    Ours, PDM-Closed's precedent (it selects by the discrete score); False is the paper's Eq. 11 (argmax of the
+    continuous score of the refined plans)."""
     execution_consistent: bool = True
     """Judge each final candidate as the closed-loop tracker executes it (LQR + bicycle with actuator lags,
     ``control.track(..., lags=True)``, from the current state) and return the reference that was judged.
@@ -79,6 +80,9 @@ class InteractConfig:
     brake_candidate: bool = True
     """Add a controlled stop at ``emergency_decel`` along the current lane to the final candidates (ours: a
     stop that keeps clear is chosen before a plan that collides, without waiting for every plan to collide)."""
+    hard_brake_decel: float = 6.0
+    """Deceleration [m/s^2] of a second, harder stop among the candidates (ours; the CEM's bound): chosen only
+    when nothing more comfortable keeps clear, since comfort ranks below safety in the tiers."""
     rear_gap: RearGapConfig | None = field(default_factory=RearGapConfig)
     """Rear-gap check of lane-change candidates (``interact.planning.safety``); None disables it (ours)."""
     plan_consistency: bool = True
@@ -90,6 +94,21 @@ class InteractConfig:
     lane_hysteresis: float = 0.03
     """Bonus added to the selection key of candidates on the previous plan's lane (ours; with
     ``plan_consistency``): a new lane has to be better by this much of the continuous score."""
+    goal_lane_bonus: float = 0.1
+    """Added to the selection key per lane a candidate's path brings the ego closer to the route (goal) lane beside
+    it, subtracted per lane away (ours: the continuous progress term's lateral pull, 1 m per m, is worth ~0.02 of
+    the score for a whole lane, too little to give up speed for a gap, so the ego stayed in its ending lane until
+    the gaps were gone). With ``one_lane_at_a_time`` a path gains at most one lane."""
+    discomfort_penalty: float = 0.1
+    """Subtracted from the selection key of a candidate whose executed trajectory, after the ego's last
+    ``comfort_history_steps`` states, breaks a discrete comfort bound (ours: comfort is a preference below the
+    safety tiers; one jerk anywhere costs a run its whole comfort term, 2/16 of the score)."""
+    comfort_history_steps: int = 15
+    """Ego states of past cycles (with ``plan_consistency``) prepended to each candidate for its comfort (ours:
+    the jerk of switching plans happens where the past meets the candidate, invisible to a 4 s window)."""
+    previous_bonus: float = 0.01
+    """Bonus added to the selection key of the previous plan itself (ours; with ``plan_consistency``): a plan
+    is kept unless another in its tier is better by this much."""
 
     @classmethod
     def paper(cls) -> InteractConfig:
@@ -97,18 +116,21 @@ class InteractConfig:
         no rear check, no memory between cycles."""
         return cls(anchors=AnchorConfig.paper(), brake_when_inadmissible=False, strict_selection=False,
                    execution_consistent=False, brake_candidate=False, rear_gap=None, plan_consistency=False,
-                   lane_hysteresis=0.0)
+                   lane_hysteresis=0.0, previous_bonus=0.0, goal_lane_bonus=0.0, discomfort_penalty=0.0)
 
 
 @dataclass(frozen=True)
 class _Memory:
     """What ``plan_consistency`` keeps from one cycle to the next: the cycle's timestep, the returned trajectory,
-    the lane its path follows, and the refined controls (T, 2) when a refined plan was selected."""
+    the lane its path follows, the refined controls (T, 2) when a refined plan was selected, and the ego's recent
+    states (for the comfort of what has been and will be executed)."""
 
     timestep: int
     trajectory: Trajectory
     lane_id: str | None
     controls: np.ndarray | None
+    past: np.ndarray
+    """(H, 7) the ego's states of the last H cycles, oldest first, the current cycle's last."""
 
 
 class InteractPlanner:
@@ -208,7 +230,9 @@ class InteractPlanner:
             choice = self._select_paper(scene, anchors, refined, refined_u, ctx, norm)
         trajectory, selected, terms, emergency = choice.trajectory, choice.selected, choice.terms, choice.emergency
         if cfg.plan_consistency:
-            self._memory = _Memory(scene.timestep, trajectory, choice.lane_id, choice.controls)
+            past = state0[None] if memory is None else np.concatenate([memory.past, state0[None]])
+            self._memory = _Memory(scene.timestep, trajectory, choice.lane_id, choice.controls,
+                                   past[-cfg.comfort_history_steps:])
         timings["selection"] = _ms(t)
         timings["total"] = _ms(t_start)
 
@@ -220,6 +244,7 @@ class InteractPlanner:
             extras={"anchor_labels": anchors.labels, "trust_weights": weights, "cem_history": history,
                     "progress_norm_m": norm, "num_candidates": len(anchors.candidate_scores),
                     "emergency_brake": bool(emergency), "selected_candidate": choice.kind,
+                    "candidates": choice.candidates,
                     "cem_samples_xy": samples_xy, "cem_elite_mask": elite_mask},
         )
 
@@ -239,7 +264,7 @@ class InteractPlanner:
             trajectory = extend_plan(refined[selected], refined_u[selected], anchors.paths[selected],
                                      cfg.output_steps, scene.vehicle, cfg.lqr)
         return _Choice(trajectory, selected, terms, bool(emergency), "refined", _lane(anchors, selected),
-                       refined_u[selected])
+                       refined_u[selected], ())
 
     def _select_strict(self, scene: Scene, state0: np.ndarray, anchors: AnchorSet, refined: np.ndarray,
                        refined_u: np.ndarray, ctx: ScoringContext, prediction, norm: float, here: str,
@@ -253,20 +278,21 @@ class InteractPlanner:
         cfg, vehicle = self.config, scene.vehicle
         n, horizon, steps = len(refined), cfg.anchors.horizon, cfg.output_steps
         plans = [extend_plan(refined[i], refined_u[i], anchors.paths[i], steps, vehicle, cfg.lqr) for i in range(n)]
-        plans += [reference_trajectory(anchors.references[i, : steps + 1]) for i in range(n)]
+        plans += [reference_trajectory(anchors.references[i, : steps + 1], state0[:3]) for i in range(n)]
         kinds = ["refined"] * n + ["anchor"] * n
         lanes = [_lane(anchors, i) for i in range(n)] * 2
         controls: list[np.ndarray | None] = [refined_u[i] for i in range(n)] + [None] * n
         if memory is not None:
-            plans.append(shifted(memory.trajectory))
+            plans.append(shifted(memory.trajectory, state0[:3]))
             kinds.append("previous")
             lanes.append(memory.lane_id)
             controls.append(None)
         if cfg.brake_candidate:
-            plans.append(braking_fallback(scene, vehicle, steps=steps, decel=cfg.emergency_decel, lqr=cfg.lqr))
-            kinds.append("brake")
-            lanes.append(here)
-            controls.append(None)
+            for decel in (cfg.emergency_decel, cfg.hard_brake_decel):
+                plans.append(braking_fallback(scene, vehicle, steps=steps, decel=decel, lqr=cfg.lqr))
+                kinds.append("brake")
+                lanes.append(here)
+                controls.append(None)
         poses = np.stack([p.poses[: steps + 1] for p in plans])
         if cfg.execution_consistent:
             _, executed = track(state0, poses, vehicle, cfg.lqr, num_steps=horizon, lags=True)
@@ -275,20 +301,32 @@ class InteractPlanner:
             executed[:n], executed[n: 2 * n] = refined, anchors.states
         rows = np.concatenate([np.arange(n), np.arange(n),
                                _nearest_rows(executed[2 * n:], anchors.states)]).astype(int)
-        count = len(plans)
-        # Score every candidate in every anchor row once (K x C batch), then read its own row.
-        grid = np.broadcast_to(executed[None], (n, *executed.shape))
+        # Row k of the (N, 2 + E) batch: refined plan k, anchor k, then the E extras (each read in its own row).
+        extras = executed[2 * n:]
+        grid = np.concatenate([executed[:n, None], executed[n: 2 * n, None],
+                               np.broadcast_to(extras[None], (n, *extras.shape))], axis=1)
+        column = np.concatenate([np.zeros(n), np.ones(n), 2 + np.arange(len(extras))]).astype(int)
         discrete = score_discrete(grid, ctx, norm)
         continuous = self._terms(grid, ctx, norm)
-        pick = (rows, np.arange(count))
+        pick = (rows, column)
+        count = len(plans)
         admissible = discrete.multiplicative[pick] >= 1.0
         if cfg.rear_gap is not None:
             admissible &= rear_gap_ok(executed, rows, prediction, scene, vehicle, cfg.rear_gap)
-        tier = np.where(admissible, np.where(discrete.ttc[pick] >= 1.0, 3, 2),
-                        np.where(discrete.total[pick] > 0.0, 1, 0))
-        key = continuous.total[pick].copy()
-        if memory is not None and cfg.lane_hysteresis > 0.0:
+        # Tiers: admissible (gates + rear gap) with TTC kept 3, admissible 2, inadmissible with a positive discrete
+        # score (a static-object graze) 1, the rest 0.
+        tier = np.where(admissible, 2 + (discrete.ttc[pick] >= 1.0), np.where(discrete.total[pick] > 0.0, 1, 0))
+        comfortable = discrete.comfort[pick]
+        if memory is not None and cfg.comfort_history_steps > 0:  # judge the past and the candidate as one
+            joined = np.concatenate([np.broadcast_to(memory.past[None], (count, *memory.past.shape)), executed],
+                                    axis=1)
+            comfortable = comfort_discrete(joined[None], ctx)[0]
+        key = continuous.total[pick] - cfg.discomfort_penalty * (comfortable < 1.0)
+        if cfg.goal_lane_bonus > 0.0:
+            key += cfg.goal_lane_bonus * lanes_gained(scene, here, lanes)
+        if memory is not None:
             key += cfg.lane_hysteresis * np.array([lane is not None and lane == memory.lane_id for lane in lanes])
+            key += cfg.previous_bonus * np.array([kind == "previous" for kind in kinds])
         best_tier = tier.max()
         key = np.where(tier == best_tier, key, -np.inf)
         chosen = int(np.argmax(key))
@@ -300,11 +338,12 @@ class InteractPlanner:
         trajectory = plans[chosen]
         if emergency and "brake" not in kinds:
             trajectory = braking_fallback(scene, vehicle, steps=steps, decel=cfg.emergency_decel, lqr=cfg.lqr)
-        # The reported terms: each refined plan's executed candidate under its own prediction (as Eq. 11 reports).
-        terms = ScoreTerms(**{name: values[np.arange(n), np.arange(n)][:, None]
-                              for name, values in continuous.as_dict().items()})
+        # The reported terms are Eq. 11's (each refined plan as planned, under its own prediction); the executed
+        # candidates' tiers and keys are in the candidate table.
+        terms = self._terms(refined[:, None], ctx, norm)
         selected = int(rows[chosen])
-        return _Choice(trajectory, selected, terms, emergency, kinds[chosen], lanes[chosen], controls[chosen])
+        table = tuple(zip(kinds, lanes, tier.tolist(), np.where(np.isfinite(key), key, np.nan).tolist(), strict=True))
+        return _Choice(trajectory, selected, terms, emergency, kinds[chosen], lanes[chosen], controls[chosen], table)
 
     def _terms(self, states: np.ndarray, ctx: ScoringContext, norm: float) -> ScoreTerms:
         if self.config.continuous_score:
@@ -316,7 +355,7 @@ class InteractPlanner:
 class _Choice:
     """The outcome of a selection: the returned trajectory, the anchor index it belongs to, the reported terms
     (N, 1), whether the emergency brake fired, the kind of candidate (refined / anchor / previous / brake), its
-    lane and its refined controls (None unless refined)."""
+    lane, its refined controls (None unless refined) and the table of all candidates."""
 
     trajectory: Trajectory
     selected: int
@@ -325,6 +364,31 @@ class _Choice:
     kind: str
     lane_id: str | None
     controls: np.ndarray | None
+    candidates: tuple[tuple[str, str | None, int, float], ...]
+    """Per final candidate (strict selection): kind, lane, tier and selection key (NaN outside the best tier)."""
+
+
+def lanes_gained(scene: Scene, here: str, lanes: list[str | None]) -> np.ndarray:
+    """(C,) lanes by which each candidate lane is closer to the route lane beside the ego than ``here`` is: the
+    number of lateral (left / right neighbour) steps from ``here`` to it minus that from the candidate's lane;
+    0 for lanes without a lateral connection to it (or None)."""
+    road = scene.map
+    ego = scene.ego
+    try:
+        target, _ = road.nearest_lane(np.array([ego.x, ego.y]), ego.heading, candidates=scene.route.lane_ids)
+    except KeyError:
+        return np.zeros(len(lanes))
+    steps = {target: 0}
+    frontier = [target]
+    while frontier:  # breadth-first over same-direction neighbours
+        lane_id = frontier.pop(0)
+        for other in (road.lanes[lane_id].left, road.lanes[lane_id].right):
+            if other is not None and other in road.lanes and other not in steps:
+                steps[other] = steps[lane_id] + 1
+                frontier.append(other)
+    if here not in steps:
+        return np.zeros(len(lanes))
+    return np.array([steps[here] - steps[lane] if lane in steps else 0.0 for lane in lanes], dtype=float)
 
 
 def _lane(anchors: AnchorSet, i: int) -> str | None:
@@ -339,23 +403,29 @@ def _nearest_rows(states: np.ndarray, anchor_states: np.ndarray) -> np.ndarray:
     return np.argmin(d, axis=1)
 
 
-def reference_trajectory(poses: np.ndarray) -> Trajectory:
+def reference_trajectory(poses: np.ndarray, start: np.ndarray | None = None, blend_steps: int = 10) -> Trajectory:
     """A ``Trajectory`` of reference poses (T+1, 3): speeds and accelerations by finite differences (the tracker
-    reads only the poses)."""
+    reads only the poses). With ``start`` (the ego's rear-axle pose (3,)), the offset ``start - poses[0]`` is
+    added with a weight falling linearly from 1 to 0 over ``blend_steps``, so the trajectory starts exactly at the
+    ego and joins the reference after 1 s."""
+    poses = np.array(poses, dtype=float)
+    if start is not None:
+        offset = np.asarray(start, dtype=float) - poses[0]
+        offset[2] = np.arctan2(np.sin(offset[2]), np.cos(offset[2]))
+        weight = np.clip(1.0 - np.arange(len(poses)) / blend_steps, 0.0, 1.0)
+        poses += weight[:, None] * offset
     step = np.hypot(*np.diff(poses[:, :2], axis=0).T) / DT
     speed = np.append(step, step[-1]) if len(step) else np.zeros(len(poses))
     acceleration = np.append(0.0, np.diff(speed) / DT)
     return Trajectory(poses=poses.copy(), speed=speed, acceleration=acceleration)
 
 
-def shifted(trajectory: Trajectory) -> Trajectory:
-    """The previous cycle's trajectory one step on: poses from index 1, the last step repeated ahead."""
+def shifted(trajectory: Trajectory, start: np.ndarray) -> Trajectory:
+    """The previous cycle's trajectory one step on (poses from index 1, the last step repeated ahead), blended
+    onto the ego's pose ``start`` (3,) over its first second (``reference_trajectory``)."""
     poses = trajectory.poses
     tail = poses[-1] + (poses[-1] - poses[-2])
-    out = np.concatenate([poses[1:], tail[None]])
-    speed = np.append(trajectory.speed[1:], trajectory.speed[-1])
-    acceleration = np.append(trajectory.acceleration[1:], trajectory.acceleration[-1])
-    return Trajectory(poses=out, speed=speed, acceleration=acceleration)
+    return reference_trajectory(np.concatenate([poses[1:], tail[None]]), start)
 
 
 def warm_start(anchors: AnchorSet, memory: _Memory | None, horizon: int) -> np.ndarray | None:
@@ -392,7 +462,8 @@ def hold_course_anchors(state0: np.ndarray, config: AnchorConfig, vehicle: Vehic
     controls = np.zeros((n, horizon, 2))
     states = rollout(state0, controls, vehicle)
     path = straight_on_path(states[0], 100.0)
-    return AnchorSet(states, controls, states[..., :3].copy(), (path,) * n,
+    reference = extend_plan(states[0], controls[0], path, config.reference_steps, vehicle, LQRConfig()).poses
+    return AnchorSet(states, controls, np.repeat(reference[None], n, axis=0), (path,) * n,
                      ("hold-course",) * n, np.zeros(n), np.arange(n))
 
 

@@ -97,6 +97,9 @@ class PDMClosedConfig:
     """IDM b [m/s^2], positive (``decel_max``)."""
     idm_exponent: float = 10.0
     """IDM delta (``BatchIDMPolicy.propagate``: ``acceleration_exponent = 10``)."""
+    brake_limit: float | None = None
+    """Largest IDM deceleration [m/s^2], positive; None clips at ``decel_max`` as PDM does. Not in PDM: INTERACT's
+    anchors keep b = ``decel_max`` in the desired gap but may brake harder when a leader does."""
     proposal_steps: int = 40
     """Scored proposal length in steps of 0.1 s (``proposal_sampling.num_poses``)."""
     trajectory_steps: int = 80
@@ -250,7 +253,7 @@ def idm_acceleration(
     s_star = s0 + v * config.headway_time + v * (v - v_lead) / (2.0 * np.sqrt(config.accel_max * b))
     free = (v / v_target) ** config.idm_exponent
     a = config.accel_max * (1.0 - free - (s_star / np.maximum(gap, s0)) ** 2)
-    return np.clip(a, -b, config.accel_max)
+    return np.clip(a, -(b if config.brake_limit is None else config.brake_limit), config.accel_max)
 
 
 def box_distance(
