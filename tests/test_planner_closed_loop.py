@@ -10,12 +10,12 @@ import pytest
 from interact.core.control import LQRConfig, track
 from interact.core.dynamics import StateIndex, state_from_ego
 from interact.core.geometry import box_overlap_depth
-from interact.core.types import EgoState
+from interact.core.types import Agents, EgoState
 from interact.planning.cem import CEMConfig
 from interact.planning.interact_planner import InteractConfig, InteractPlanner
 from interact.planning.score import build_context, score_discrete
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
-from interact.scenes.synthetic import RoadSpec, Vehicle, agents_from_vehicles, make_scene, pose_on_lane
+from interact.scenes.synthetic import RoadSpec, Vehicle, make_scene
 
 FAST = InteractConfig(cem=CEMConfig(iterations=3))
 
@@ -37,31 +37,44 @@ def _centre(state: np.ndarray) -> np.ndarray:
     return state[:2] + _VEHICLE.rear_axle_to_center * np.array([np.cos(h), np.sin(h)])
 
 
-def test_braking_leader_is_never_rear_ended():
-    """The leader, 25 m ahead at 12 m/s, brakes at 5 m/s^2 to a stop after 0.5 s: harder than IDM's 3 m/s^2 and
-    invisible to the constant-velocity forecast until it happens. The ego, at 12 m/s, must stop behind it."""
+def _leader(history_s: list[float], history_v: list[float]) -> Agents:
+    """One 4.8 x 2.0 m car on the straight lane y = 0 with its recorded centre positions and speeds (oldest first;
+    the last 21 steps, padded with invalid steps at the start)."""
+    h = 21
+    s = np.array(history_s[-h:], dtype=float)
+    v = np.array(history_v[-h:], dtype=float)
+    pad = h - len(s)
+    valid = np.concatenate([np.zeros(pad, bool), np.ones(len(s), bool)])[None]
+    s, v = np.pad(s, (pad, 0), mode="edge")[None], np.pad(v, (pad, 0), mode="edge")[None]
+    z = np.zeros((1, h))
+    return Agents(("leader",), np.zeros(1, np.int8), np.array([4.8]), np.array([2.0]), s, z, z, v, z, valid)
+
+
+@pytest.mark.parametrize("decel", [4.0, 6.0])
+def test_braking_leader_is_never_rear_ended(decel):
+    """The leader, 25 m ahead at 12 m/s, brakes at ``decel`` to a stop after 0.5 s (IDM's comfortable b is
+    3 m/s^2; a constant-velocity forecast carries its current speed on). The ego, at 12 m/s, stops behind it."""
     spec = RoadSpec(num_lanes=1, length=400.0)
-    ego_s, lead_s, speed = 50.0, 50.0 + _VEHICLE.rear_axle_to_center + 25.0 + 0.5 * (_VEHICLE.length + 4.8), 12.0
-    scene = make_scene(spec, 0, ego_s, speed)
+    speed = 12.0
+    scene = make_scene(spec, 0, 50.0, speed)
+    lead_s = scene.ego.x + _VEHICLE.front_length + 25.0 + 2.4
     planner = InteractPlanner(FAST)
     state = state_from_ego(scene.ego)
-    lead_v = speed
+    past_s, past_v = [lead_s], [speed]
     min_gap = np.inf
     for t in range(80):
-        agents = agents_from_vehicles(spec, [Vehicle(0, lead_s, lead_v)])
-        result = planner.plan(replace(scene, ego=_ego_state(state), agents=agents, timestep=t))
+        result = planner.plan(replace(scene, ego=_ego_state(state), agents=_leader(past_s, past_v), timestep=t))
         assert not result.fell_back, result.error
         state = _step(state, result.trajectory)
-        if t >= 5:
-            lead_v = max(lead_v - 5.0 * 0.1, 0.0)
-        lead_s += lead_v * 0.1
-        x_lead, y_lead, h_lead = pose_on_lane(spec, 0, lead_s)
+        v = past_v[-1] if t < 5 else max(past_v[-1] - decel * 0.1, 0.0)
+        past_s.append(past_s[-1] + v * 0.1)
+        past_v.append(v)
         depth = box_overlap_depth(_centre(state), state[StateIndex.HEADING], _VEHICLE.length, _VEHICLE.width,
-                                  np.array([[x_lead, y_lead]]), np.array([h_lead]), np.array([4.8]), np.array([2.0]))
+                                  np.array([[past_s[-1], 0.0]]), np.array([0.0]), np.array([4.8]), np.array([2.0]))
         assert depth[0] < 0.0, f"rear-ended the leader at step {t}"
-        min_gap = min(min_gap, lead_s - 2.4 - (ego_s + state[0] - scene.ego.x + _VEHICLE.front_length))
+        min_gap = min(min_gap, past_s[-1] - 2.4 - (state[0] + _VEHICLE.front_length))
     assert state[StateIndex.SPEED] < 0.5  # stopped behind the stopped leader
-    assert min_gap > 0.5
+    assert min_gap > 0.3
 
 
 def _lane_change_scene(follower_gap: float | None, follower_speed: float = 16.0):

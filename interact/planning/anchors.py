@@ -100,13 +100,17 @@ class AnchorConfig:
     """Drop the route lane beside the ego as a path unless it is the ego's lane or a neighbour (ours)."""
     admissible_first: bool = True
     """Farthest-point sampling over discretely admissible candidates first (ours)."""
+    lane_coverage: bool = True
+    """Seed farthest-point sampling with the best candidate of every lane (admissible ones first), so each lane
+    keeps an anchor (ours: the ranking forecast can make a whole lane look worse for a cycle, and a lane that
+    gets no anchor gets no prediction, no refinement and no chance)."""
 
     @classmethod
     def paper(cls) -> AnchorConfig:
         """The paper's literal anchor generation (Sec. III-A): Eq. 1-2 speed profiles, fixed join times, the
         route lane as a path wherever it is, farthest-point sampling over all candidates."""
         return cls(speed_model="constant-rate", max_lateral_accel=0.0, join_max_heading_change=float("inf"),
-                   one_lane_at_a_time=False, admissible_first=False)
+                   one_lane_at_a_time=False, admissible_first=False, lane_coverage=False)
 
     def __post_init__(self) -> None:
         if self.speed_model not in ("idm", "constant-rate"):
@@ -322,7 +326,13 @@ def generate_anchors(
     if config.admissible_first and admissible_fn is not None:
         admissible = np.flatnonzero(admissible_fn(states[None]))
         pool = admissible if admissible.size else pool
-    first = int(pool[np.argmax(scores[pool])])
+    first = [int(pool[np.argmax(scores[pool])])]
+    if config.lane_coverage:  # the best candidate of every other lane next, so no lane goes unexplored
+        lane_of = np.array([paths[path_of[i]][0] for i in range(len(scores))])
+        for lane_id in [lane for lane in dict.fromkeys(lane_of[pool]) if lane != lane_of[first[0]]]:
+            members = pool[lane_of[pool] == lane_id]
+            first.append(int(members[np.argmax(scores[members])]))
+        first = first[: config.num_anchors]
     keep = farthest_point_sampling(states[:, 1:, :2], first, config.num_anchors, pool)
     return AnchorSet(
         states=states[keep],
@@ -336,18 +346,19 @@ def generate_anchors(
     )
 
 
-def farthest_point_sampling(xy: np.ndarray, first: int, num: int, pool: np.ndarray | None = None) -> np.ndarray:
+def farthest_point_sampling(xy: np.ndarray, first: int | list[int], num: int,
+                            pool: np.ndarray | None = None) -> np.ndarray:
     """Indices of ``num`` trajectories (C, T, 2) chosen greedily to maximise the distance to the
-    already chosen ones, starting from ``first``. Distance = mean over t of ||p_t^i - p_t^j||.
-    With ``pool`` (indices), candidates are drawn from the pool first and from the rest only once the pool
-    is used up. Returns fewer than ``num`` only if there are fewer candidates."""
+    already chosen ones, starting from ``first`` (one index or several seeds). Distance = mean over t of
+    ||p_t^i - p_t^j||. With ``pool`` (indices), candidates are drawn from the pool first and from the rest only
+    once the pool is used up. Returns fewer than ``num`` only if there are fewer candidates."""
     count = xy.shape[0]
     num = min(num, count)
-    chosen = [first]
-    nearest = np.linalg.norm(xy - xy[first], axis=-1).mean(axis=-1)
+    chosen = [first] if isinstance(first, int | np.integer) else list(first)
+    nearest = np.min([np.linalg.norm(xy - xy[c], axis=-1).mean(axis=-1) for c in chosen], axis=0)
     preferred = np.zeros(count, dtype=bool)
     preferred[np.arange(count) if pool is None else pool] = True
-    for _ in range(num - 1):
+    for _ in range(num - len(chosen)):
         taken = np.zeros(count, dtype=bool)
         taken[chosen] = True
         open_pool = preferred & ~taken

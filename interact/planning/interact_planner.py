@@ -8,6 +8,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from interact.core.comfort import JERK_WINDOW, comfortable
 from interact.core.control import LQRConfig, track
 from interact.core.dynamics import rollout, state_from_ego, trajectory_from_states
 from interact.core.geometry import interpolate_polyline, project_to_polyline
@@ -24,10 +25,10 @@ from interact.planning.score import (
     ScoreTerms,
     ScoringContext,
     build_context,
-    comfort_discrete,
     score_continuous,
     score_discrete,
 )
+from interact.planning.signals import with_signal_stops
 from interact.prediction.base import Predictor
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 
@@ -63,6 +64,14 @@ class InteractConfig:
     parked car, alternating between plans that all score 0."""
     emergency_decel: float = 4.05
     """Deceleration [m/s^2] of that stop (PDM's ``min_long_accel = -4.05``)."""
+    safety_forecast: bool = True
+    """Agents braking now keep braking in a second, ego-independent forecast (``ConstantVelocityPredictor(
+    keep_braking=True)``) that the anchors' IDM leaders and ranking use, and under which a final candidate must
+    not collide at fault to be admissible (ours: a constant-velocity forecast carries a braking leader's current
+    speed on, so the gap closes faster than any plan expects; most lane-change collisions were that)."""
+    stop_at_signals: bool = True
+    """Red (and stoppable amber) lights as stopped objects at their stop lines (``planning.signals``, nuPlan /
+    PDM-Closed's rule; the paper is silent, and PDM-Closed does the same here, so the comparison is fair)."""
     strict_selection: bool = True
     """Select among the refined plans, their anchors and the extra candidates (``brake_candidate``,
     ``plan_consistency``) by tiers of the discrete PDM score of what the tracker will execute: no at-fault
@@ -96,7 +105,8 @@ class InteractConfig:
     ``plan_consistency``): a new lane has to be better by this much of the continuous score."""
     goal_lane_bonus: float = 0.1
     """Added to the selection key per lane a candidate's path brings the ego closer to the route (goal) lane beside
-    it, subtracted per lane away (ours: the continuous progress term's lateral pull, 1 m per m, is worth ~0.02 of
+    it, subtracted per lane away, while the ego's lane is off the route (ours; on the route, leaving it to pass an
+    obstacle costs nothing extra: the continuous progress term's lateral pull, 1 m per m, is worth ~0.02 of
     the score for a whole lane, too little to give up speed for a gap, so the ego stayed in its ending lane until
     the gaps were gone). With ``one_lane_at_a_time`` a path gains at most one lane."""
     discomfort_penalty: float = 0.1
@@ -104,8 +114,10 @@ class InteractConfig:
     ``comfort_history_steps`` states, breaks a discrete comfort bound (ours: comfort is a preference below the
     safety tiers; one jerk anywhere costs a run its whole comfort term, 2/16 of the score)."""
     comfort_history_steps: int = 15
-    """Ego states of past cycles (with ``plan_consistency``) prepended to each candidate for its comfort (ours:
-    the jerk of switching plans happens where the past meets the candidate, invisible to a 4 s window)."""
+    """Ego states of past cycles (with ``plan_consistency``) prepended to each candidate for its comfort, judged by
+    nuPlan's closed-loop comfort metric itself (``interact.core.comfort``; ours: the jerk of switching plans
+    happens where the past meets the candidate, invisible to the PDM score's 4 s window); 0 uses the PDM score's
+    comfort term of the candidate alone."""
     previous_bonus: float = 0.01
     """Bonus added to the selection key of the previous plan itself (ours; with ``plan_consistency``): a plan
     is kept unless another in its tier is better by this much."""
@@ -115,6 +127,7 @@ class InteractConfig:
         """The paper's literal algorithm (Sec. III): Eq. 1-2 anchors, lag-free plans, Eq. 11 selection, no brake,
         no rear check, no memory between cycles."""
         return cls(anchors=AnchorConfig.paper(), brake_when_inadmissible=False, strict_selection=False,
+                   safety_forecast=False,
                    execution_consistent=False, brake_candidate=False, rear_gap=None, plan_consistency=False,
                    lane_hysteresis=0.0, previous_bonus=0.0, goal_lane_bonus=0.0, discomfort_penalty=0.0)
 
@@ -145,7 +158,7 @@ class InteractPlanner:
         self.config = config if config is not None else InteractConfig()
         self.predictor = predictor if predictor is not None else ConstantVelocityPredictor()
         self.vehicle = vehicle
-        self._cv = ConstantVelocityPredictor()
+        self._cv = ConstantVelocityPredictor(keep_braking=self.config.safety_forecast)
         self._memory: _Memory | None = None
 
     def reset(self) -> None:
@@ -175,6 +188,8 @@ class InteractPlanner:
 
     def _plan(self, scene: Scene, vehicle: VehicleParams, t_start: float, memory: _Memory | None) -> PlanResult:
         cfg = self.config
+        if cfg.stop_at_signals:
+            scene = with_signal_stops(scene, vehicle)  # red lights are stopped objects (nuPlan / PDM)
         rng = np.random.default_rng([cfg.seed, scene.timestep])
         state0 = state_from_ego(scene.ego)
         u_min, u_max = np.asarray(cfg.cem.u_min), np.asarray(cfg.cem.u_max)
@@ -185,7 +200,7 @@ class InteractPlanner:
         # 1. Anchors, ranked against an ego-independent constant-velocity forecast.
         t = time.perf_counter()
         cv_steps = max(cfg.prediction_horizon, cfg.anchors.idm_steps)
-        cv = self._cv.predict(scene, state0[None, None], cv_steps, rng)
+        cv = self._cv.predict(scene, state0[None, None], cv_steps, rng)  # braking agents keep braking (safety)
         rank_ctx = build_context(scene, cv, cfg.score)
         if cfg.use_anchors:
             anchors = generate_anchors(
@@ -224,8 +239,9 @@ class InteractPlanner:
         # 4. Selection.
         t = time.perf_counter()
         if cfg.strict_selection:
+            safety_ctx = rank_ctx if cfg.safety_forecast and np.any(self._cv.braking(scene) < 0.0) else None
             choice = self._select_strict(scene, state0, anchors, refined, refined_u, ctx, prediction, norm, here,
-                                         memory)
+                                         memory, safety_ctx)
         else:
             choice = self._select_paper(scene, anchors, refined, refined_u, ctx, norm)
         trajectory, selected, terms, emergency = choice.trajectory, choice.selected, choice.terms, choice.emergency
@@ -268,7 +284,7 @@ class InteractPlanner:
 
     def _select_strict(self, scene: Scene, state0: np.ndarray, anchors: AnchorSet, refined: np.ndarray,
                        refined_u: np.ndarray, ctx: ScoringContext, prediction, norm: float, here: str,
-                       memory: _Memory | None) -> _Choice:
+                       memory: _Memory | None, safety_ctx: ScoringContext | None = None) -> _Choice:
         """Tiered selection by the discrete PDM score of the executed candidates (``InteractConfig.strict_selection``).
 
         Candidates: the N refined plans (as extended 8 s references), their N anchors (their references), the
@@ -313,16 +329,23 @@ class InteractPlanner:
         admissible = discrete.multiplicative[pick] >= 1.0
         if cfg.rear_gap is not None:
             admissible &= rear_gap_ok(executed, rows, prediction, scene, vehicle, cfg.rear_gap)
+        if safety_ctx is not None:  # no at-fault collision with braking agents that keep braking either
+            admissible &= score_discrete(executed[None], safety_ctx, norm).no_collision[0] >= 1.0
         # Tiers: admissible (gates + rear gap) with TTC kept 3, admissible 2, inadmissible with a positive discrete
         # score (a static-object graze) 1, the rest 0.
         tier = np.where(admissible, 2 + (discrete.ttc[pick] >= 1.0), np.where(discrete.total[pick] > 0.0, 1, 0))
-        comfortable = discrete.comfort[pick]
-        if memory is not None and cfg.comfort_history_steps > 0:  # judge the past and the candidate as one
-            joined = np.concatenate([np.broadcast_to(memory.past[None], (count, *memory.past.shape)), executed],
-                                    axis=1)
-            comfortable = comfort_discrete(joined[None], ctx)[0]
-        key = continuous.total[pick] - cfg.discomfort_penalty * (comfortable < 1.0)
-        if cfg.goal_lane_bonus > 0.0:
+        comfort_ok = discrete.comfort[pick] >= 1.0
+        if cfg.comfort_history_steps > 0:
+            # nuPlan's run-level comfort filters over the ego's past joined to each executed candidate. The filters
+            # see only one side of the window's ends: its last half filter length is left out, and so is its first
+            # unless the past reaches back to the run's first step, where the metric has the same edge.
+            past = state0[None][:0] if memory is None else memory.past
+            joined = np.concatenate([np.broadcast_to(past[None], (count, *past.shape)), executed], axis=1)
+            edge = JERK_WINDOW // 2
+            first = 0 if scene.timestep - len(past) <= 0 else edge
+            comfort_ok = comfortable(joined, ctx.dt, vehicle.rear_axle_to_center, first, -edge)
+        key = continuous.total[pick] - cfg.discomfort_penalty * ~comfort_ok
+        if cfg.goal_lane_bonus > 0.0 and here not in scene.route.lane_ids:  # a lane change the route demands
             key += cfg.goal_lane_bonus * lanes_gained(scene, here, lanes)
         if memory is not None:
             key += cfg.lane_hysteresis * np.array([lane is not None and lane == memory.lane_id for lane in lanes])
@@ -421,11 +444,26 @@ def reference_trajectory(poses: np.ndarray, start: np.ndarray | None = None, ble
 
 
 def shifted(trajectory: Trajectory, start: np.ndarray) -> Trajectory:
-    """The previous cycle's trajectory one step on (poses from index 1, the last step repeated ahead), blended
-    onto the ego's pose ``start`` (3,) over its first second (``reference_trajectory``)."""
+    """The previous cycle's trajectory continued from where the ego is now: re-timed so that its index 0 is the
+    ego's projection ``start`` (3,) on it (nominally one step on; the tracker controls speed, not position, so a
+    plan kept on its own clock would run away from a lagging ego), sampled at the same dt (linear in the index,
+    the last step repeated beyond the end) and blended onto the ego's pose over its first second
+    (``reference_trajectory``)."""
     poses = trajectory.poses
-    tail = poses[-1] + (poses[-1] - poses[-2])
-    return reference_trajectory(np.concatenate([poses[1:], tail[None]]), start)
+    xy = poses[:, :2]
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    s_ego = float(project_to_polyline(np.asarray(start, dtype=float)[None, :2], xy, s)[0][0]) if s[-1] > 0 else 0.0
+    index = np.arange(len(s), dtype=float)
+    moving = np.concatenate([[True], np.diff(s) > 1e-9])  # np.interp needs increasing arc lengths
+    tau = float(np.interp(s_ego, s[moving], index[moving]))
+    query = tau + index
+    last = len(poses) - 1
+    base = np.minimum(query, last)
+    heading = np.unwrap(poses[:, 2])
+    out = np.stack([np.interp(base, index, xy[:, 0]), np.interp(base, index, xy[:, 1]),
+                    np.interp(base, index, heading)], axis=-1)
+    out[:, :2] += np.maximum(query - last, 0.0)[:, None] * (xy[-1] - xy[-2])
+    return reference_trajectory(out, start)
 
 
 def warm_start(anchors: AnchorSet, memory: _Memory | None, horizon: int) -> np.ndarray | None:

@@ -377,18 +377,11 @@ def score_discrete(
     in_junction = _lane_flags(ctx, states[..., :2], ctx.junction)
     ttc = _ttc_discrete(ego, ctx, multiple | off_road | in_junction)
 
-    comfortable = comfort_discrete(states, ctx)
-    speed = _speed_limit(ego, ctx)
-    return _aggregate(ctx, no_collision, drivable, direction, progress, ttc, comfortable, speed,
-                      progress_m, time_to_collision)
-
-
-def comfort_discrete(states: np.ndarray, ctx: ScoringContext) -> np.ndarray:
-    """The discrete comfort term alone (K, S): 1.0 iff every filtered comfort signal of ``states`` (K, S, N, 7),
-    of any length N, stays strictly within its bounds (§1.8). INTERACT's selection applies it to the ego's recent
-    past followed by a candidate, so that a jerk where the two meet counts."""
     low, high, lo, hi = _comfort_extremes(states, ctx, rounded=True)
-    return ((low > lo) & (high < hi)).all(axis=0).astype(float)
+    comfortable = ((low > lo) & (high < hi)).all(axis=0)
+    speed = _speed_limit(ego, ctx)
+    return _aggregate(ctx, no_collision, drivable, direction, progress, ttc, comfortable.astype(float), speed,
+                      progress_m, time_to_collision)
 
 
 def score_continuous(states: np.ndarray, ctx: ScoringContext, progress_norm: float | np.ndarray) -> ScoreTerms:

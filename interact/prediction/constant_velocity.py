@@ -14,9 +14,42 @@ class ConstantVelocityPredictor:
     """Every box moves along its own heading at its current speed, ``c_t = c_0 + |v| (cos psi',
     sin psi') t``, where ``psi'`` is the box heading flipped by pi when the velocity points backwards
     (|heading - atan2(vy, vx)| >= pi/2). No rotation, no map following; static objects stay.
-    Ego-independent: one future, broadcast to all anchors."""
+    Ego-independent: one future, broadcast to all anchors.
+
+    ``keep_braking`` (not PDM's; INTERACT's safety forecast): an agent ahead of the ego in its lane (centre
+    ``0 < x`` and ``|y| < ahead_half_width`` in the ego's rear-axle frame) whose speed fell by more than
+    ``min_decel`` [m/s^2] over the last ``decel_window`` history steps keeps that deceleration a < 0 until it
+    stands or for ``brake_duration`` [s], whichever comes first, then keeps its speed:
+    ``t' = min(t, t_b)``, ``t_b = min(-|v| / a, brake_duration)``,
+    ``d(t) = |v| t' + a t'^2 / 2 + (|v| + a t_b)(t - t')``.
+    Only the ego's leaders: traffic beside it brakes to let others in and would block every merge if it kept on;
+    and only for a while, as a brief touch of the brakes is no stop (the next cycle sees a lasting one again)."""
 
     name = "cv"
+
+    def __init__(self, keep_braking: bool = False, decel_window: int = 5, min_decel: float = 0.5,
+                 ahead_half_width: float = 2.0, brake_duration: float = 2.0):
+        self.keep_braking = keep_braking
+        self.decel_window = decel_window
+        self.min_decel = min_decel
+        self.ahead_half_width = ahead_half_width
+        self.brake_duration = brake_duration
+
+    def braking(self, scene: Scene) -> np.ndarray:
+        """(A,) the deceleration a <= 0 [m/s^2] each agent keeps (0 unless ``keep_braking`` and braking now)."""
+        a = scene.agents
+        k = min(self.decel_window, a.history_len - 1)
+        if not self.keep_braking or k < 1 or a.num == 0:
+            return np.zeros(a.num)
+        speed = np.hypot(a.vx, a.vy)
+        rate = (speed[:, -1] - speed[:, -1 - k]) / (k * DT)
+        ego = scene.ego
+        dx, dy = a.x[:, -1] - ego.x, a.y[:, -1] - ego.y
+        lon = dx * np.cos(ego.heading) + dy * np.sin(ego.heading)
+        lat = -dx * np.sin(ego.heading) + dy * np.cos(ego.heading)
+        ok = a.valid[:, -1] & a.valid[:, -1 - k] & (a.types != AgentType.STATIC)
+        ok &= (lon > 0.0) & (np.abs(lat) < self.ahead_half_width)
+        return np.where(ok & (rate < -self.min_decel), rate, 0.0)
 
     def predict(
         self, scene: Scene, anchors: np.ndarray, horizon: int, rng: np.random.Generator | None = None
@@ -30,16 +63,22 @@ class ConstantVelocityPredictor:
         backwards = np.abs(wrap_angle(h0 - np.arctan2(vy, vx))) >= 0.5 * np.pi
         direction = np.where(backwards & (speed > 0), wrap_angle(h0 + np.pi), h0)
         t = np.arange(horizon + 1) * DT
-        dist = speed[:, None] * t[None, :]
+        decel = self.braking(scene)[:, None]  # (A, 1), 0 for constant velocity
+        t_brake = np.where(decel < 0.0, np.minimum(speed[:, None] / np.maximum(-decel, 1e-9), self.brake_duration),
+                           0.0)
+        braking = np.minimum(t[None, :], t_brake)
+        after = speed[:, None] + decel * t_brake  # the speed it keeps once braking ends
+        dist = speed[:, None] * braking + 0.5 * decel * braking**2 + after * (t[None, :] - braking)
         xy = np.stack(
             [x0[:, None] + dist * np.cos(direction)[:, None], y0[:, None] + dist * np.sin(direction)[:, None]], axis=-1
         )
-        vel = np.stack([speed * np.cos(direction), speed * np.sin(direction)], axis=-1)
+        speed_t = speed[:, None] + decel * braking  # (A, F+1)
+        vel = np.stack([speed_t * np.cos(direction)[:, None], speed_t * np.sin(direction)[:, None]], axis=-1)
         shape = (a.num, horizon + 1)
         valid = np.broadcast_to(a.valid[:, -1:], shape)
         return Prediction(
             xy=np.broadcast_to(xy, (num_anchors,) + xy.shape),
             heading=np.broadcast_to(h0[:, None], (num_anchors,) + shape),
-            velocity=np.broadcast_to(vel[:, None, :], (num_anchors,) + shape + (2,)),
+            velocity=np.broadcast_to(vel, (num_anchors,) + shape + (2,)),
             valid=np.broadcast_to(valid, (num_anchors,) + shape),
         )

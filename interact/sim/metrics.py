@@ -30,8 +30,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.signal import savgol_filter
 
+from interact.core.comfort import COMFORT_BOUNDS
+from interact.core.comfort import comfort_signals as core_comfort_signals
 from interact.core.dynamics import StateIndex, center_xy
 from interact.core.geometry import (
     box_corners,
@@ -69,17 +70,6 @@ TTC_STOPPED_SPEED = 5e-3
 """[m/s] steps with a slower ego are skipped by the TTC check (§3.4)."""
 MAX_OVERSPEED = 2.23
 """[m/s] speed_limit_compliance ``max_overspeed_value_threshold`` (§3.4)."""
-COMFORT_BOUNDS = {
-    "lon_accel": (-4.05, 2.40),
-    "lat_accel": (-4.89, 4.89),
-    "jerk_magnitude": (-8.37, 8.37),
-    "lon_jerk": (-4.13, 4.13),
-    "yaw_rate": (-0.95, 0.95),
-    "yaw_accel": (-1.93, 1.93),
-}
-"""Strict bounds [m/s^2, m/s^3, rad/s, rad/s^2] of ego_is_comfortable (§3.4, §1.8)."""
-ACCEL_WINDOW, JERK_WINDOW, YAW_WINDOW, COMFORT_DECIMALS = 8, 15, 5, 8
-"""Savitzky-Golay windows [steps] of nuPlan's state extractors and their rounding (§1.8 notes)."""
 LANE_CHANGE_FALLBACK = 0.2607
 """interPlan's lane_changes_to_goal score when the initial lane-change count is undefined (§4.5)."""
 WEIGHTS = {
@@ -440,40 +430,9 @@ def time_to_collision_within_bound(log: RunLog) -> MetricResult:
 
 
 # ---------------------------------------------------------------------------------------------- comfort
-def _savgol(signal: np.ndarray, window: int, polyorder: int, deriv: int, dt: float) -> np.ndarray:
-    # nuPlan caps the window at the signal length; a window must exceed the polynomial order.
-    window = min(window, len(signal))
-    if window <= polyorder:
-        return np.zeros_like(signal) if deriv else signal
-    return np.round(savgol_filter(signal, window, polyorder, deriv=deriv, delta=dt), COMFORT_DECIMALS)
-
-
 def comfort_signals(log: RunLog) -> dict[str, np.ndarray]:
-    """nuPlan's six comfort signals (N+1,) over the whole run (``NPM/utils/state_extractors.py``, §1.8 notes).
-
-    Centre longitudinal acceleration a_x = a + d (ω² + α) with d = ``rear_axle_to_center``, ω the yaw rate and
-    α = dω/dt (nuPlan's ``center_acceleration_2d``, which shifts the x component only); the lateral one equals the
-    rear axle's, 0 in the kinematic state layout. Accelerations: SG(poly 2, window 8); jerks: SG'(poly 2, window 15)
-    of the smoothed |a| (jerk magnitude; nuPlan's acceleration magnitude is the rear axle's) and of the smoothed
-    a_x; yaw rate / acceleration: SG' (poly 2) / SG'' (poly 3) of the unwrapped heading, window 5. Every stage is
-    rounded to 8 decimals.
-    """
-    dt = log.dt
-    accel = log.ego[:, StateIndex.ACCEL]
-    omega = log.ego[:, StateIndex.YAW_RATE]
-    alpha = np.gradient(omega, dt) if len(omega) > 1 else np.zeros_like(omega)
-    ax_centre = accel + log.vehicle.rear_axle_to_center * (omega**2 + alpha)
-    lon = _savgol(ax_centre, ACCEL_WINDOW, 2, 0, dt)
-    magnitude = _savgol(np.abs(accel), ACCEL_WINDOW, 2, 0, dt)
-    heading = np.unwrap(log.ego[:, StateIndex.HEADING])
-    return {
-        "lon_accel": lon,
-        "lat_accel": np.zeros_like(lon),
-        "jerk_magnitude": _savgol(magnitude, JERK_WINDOW, 2, 1, dt),
-        "lon_jerk": _savgol(lon, JERK_WINDOW, 2, 1, dt),
-        "yaw_rate": _savgol(heading, YAW_WINDOW, 2, 1, dt),
-        "yaw_accel": _savgol(heading, YAW_WINDOW, 3, 2, dt),
-    }
+    """nuPlan's six comfort signals (N+1,) over the whole run (``interact.core.comfort``, §1.8 notes)."""
+    return core_comfort_signals(log.ego, log.dt, log.vehicle.rear_axle_to_center)
 
 
 def ego_is_comfortable(log: RunLog) -> MetricResult:
