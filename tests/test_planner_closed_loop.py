@@ -9,8 +9,10 @@ import pytest
 
 from interact.core.control import LQRConfig, track
 from interact.core.dynamics import StateIndex, state_from_ego
-from interact.core.geometry import box_overlap_depth
-from interact.core.types import Agents, EgoState
+from interact.core.geometry import box_overlap_depth, project_to_polyline
+from interact.core.roadmap import Lane, LaneKind, RoadMap
+from interact.core.types import Agents, EgoState, Route, Scene
+from interact.planning.anchors import AnchorConfig, generate_anchors
 from interact.planning.cem import CEMConfig
 from interact.planning.interact_planner import InteractConfig, InteractPlanner
 from interact.planning.score import build_context, score_discrete
@@ -92,33 +94,72 @@ def _lane_change_scene(follower_gap: float | None, follower_speed: float = 16.0)
 def test_car_closing_from_behind_blocks_the_lane_change():
     free = InteractPlanner(FAST).plan(_lane_change_scene(None))
     assert free.trajectory.poses[30, 1] > 2.0  # changes into lane 1 (y = 3.5 m) within 3 s
-    blocked_scene = _lane_change_scene(8.0)
-    blocked = InteractPlanner(FAST).plan(blocked_scene)
-    assert not blocked.fell_back, blocked.error
-    assert blocked.trajectory.poses[30, 1] < 1.0  # stays in lane 0 while the car closes at 6 m/s from 8 m
-    # Without the rear-gap check the same scene merges in front of it.
-    unchecked = InteractPlanner(replace(FAST, rear_gap=None)).plan(blocked_scene)
-    assert unchecked.trajectory.poses[30, 1] > 2.0
+    closing = InteractPlanner(FAST).plan(_lane_change_scene(8.0, follower_speed=16.0))
+    assert not closing.fell_back, closing.error
+    assert closing.trajectory.poses[30, 1] < 1.0  # stays in lane 0 while the car closes at 6 m/s from 8 m
 
 
-def test_tight_turn_is_driven_on_the_road_and_in_direction():
-    """A 1-lane bend of radius 12 m (about 180 deg) at a 15 m/s limit: the curvature cap slows the ego so that it
-    stays on its lane and within nuPlan's yaw-rate comfort bound; the paper's anchors keep their speed."""
-    spec = RoadSpec(num_lanes=1, length=120.0, radius=12.0)
-    scene = make_scene(spec, 0, 5.0, 10.0)
+def test_rear_gap_check_keeps_a_follower_its_gap():
+    """A car 4 m behind in the target lane at the ego's speed: no collision follows under constant velocity, but
+    the gap is below 2 m + 0.4 s x 10 m/s, so the rear-gap check holds the lane change back; without it the ego
+    cuts in."""
+    scene = _lane_change_scene(4.0, follower_speed=10.0)
+    assert InteractPlanner(FAST).plan(scene).trajectory.poses[30, 1] < 1.0
+    assert InteractPlanner(replace(FAST, rear_gap=None)).plan(scene).trajectory.poses[30, 1] > 2.0
+
+
+TURN_RADIUS = 10.0
+
+
+def _turn_scene(speed: float) -> Scene:
+    """One 3.5 m lane: 80 m straight east to (0, 0), a 90 deg left junction turn of radius 10 m (a connector) to
+    (10, 10), then 80 m north; 13.9 m/s limit. The ego drives east at ``speed`` 30 m before the turn."""
+    approach = np.stack([np.linspace(-80.0, 0.0, 41), np.zeros(41)], axis=-1)
+    angle = np.linspace(-0.5 * np.pi, 0.0, 16)
+    arc = np.stack([TURN_RADIUS * np.cos(angle), TURN_RADIUS + TURN_RADIUS * np.sin(angle)], axis=-1)
+    exit_ = np.stack([np.full(41, TURN_RADIUS), np.linspace(TURN_RADIUS, TURN_RADIUS + 80.0, 41)], axis=-1)
+    lanes = {
+        "in": Lane("in", approach, np.full(41, 3.5), 13.9, successors=("turn",)),
+        "turn": Lane("turn", arc, np.full(16, 3.5), 13.9, kind=LaneKind.CONNECTOR, successors=("out",),
+                     predecessors=("in",)),
+        "out": Lane("out", exit_, np.full(41, 3.5), 13.9, predecessors=("turn",)),
+    }
+    road = RoadMap(lanes)
+    route = Route(("in", "turn", "out"), exit_[-1])
+    return Scene(road, EgoState(-30.0, 0.0, 0.0, speed), Agents.empty(21), route, _VEHICLE)
+
+
+def test_junction_turn_stays_on_the_road_and_in_direction():
+    """Approaching a 10 m-radius 90 deg junction turn at 13.9 m/s: the curvature cap slows the ego so that it
+    keeps its lane through the turn (centre within 0.6 m of the centreline), never drives against the lane and
+    keeps nuPlan's yaw-rate comfort bound; it ends up heading north on the exit lane."""
+    scene = _turn_scene(13.9)
     planner = InteractPlanner(FAST)
     state = state_from_ego(scene.ego)
-    lane = scene.map.lanes[scene.route.lane_ids[0]]
-    for t in range(40):
+    centreline = scene.map.chain_polyline(scene.route.lane_ids)[0]
+    for t in range(70):
         result = planner.plan(replace(scene, ego=_ego_state(state), timestep=t))
         assert not result.fell_back, result.error
         state = _step(state, result.trajectory)
-        d = np.hypot(*(state[:2] - scene.map.chain_polyline(scene.route.lane_ids)[0][0]).T)
-        assert d >= 0.0
-        radius = np.hypot(state[0] - 0.0, state[1] - 12.0)
-        assert abs(radius - 12.0) < 0.6, f"left its lane at step {t}: radius {radius:.2f} m"
-        assert abs(state[StateIndex.SPEED] * np.tan(state[StateIndex.STEER]) / _VEHICLE.wheel_base) < 0.95
-    assert lane.width > 0
+        offset = abs(float(project_to_polyline(_centre(state)[None], centreline)[1][0]))
+        assert offset < 0.6, f"left its lane at step {t}: {offset:.2f} m from the centreline"
+        yaw_rate = state[StateIndex.SPEED] * np.tan(state[StateIndex.STEER]) / _VEHICLE.wheel_base
+        assert abs(yaw_rate) < 0.95, f"yaw rate {yaw_rate:.2f} rad/s at step {t}"
+        assert state[StateIndex.SPEED] >= 0.0
+    assert state[1] > TURN_RADIUS + 5.0 and abs(state[StateIndex.HEADING] - 0.5 * np.pi) < 0.15
+
+
+def test_paper_anchors_take_the_turn_too_fast():
+    """The literal anchors (Eq. 1 at the limit) keep their speed into the same turn; the curvature cap does not."""
+    scene = _turn_scene(13.9)
+    paper = AnchorConfig.paper()
+    capped = AnchorConfig()
+    limits = np.array(CEMConfig().u_min), np.array(CEMConfig().u_max)
+    fast = generate_anchors(scene, lambda x: x[..., -1, 0], paper, *limits, _VEHICLE)
+    slow = generate_anchors(scene, lambda x: x[..., -1, 0], capped, *limits, _VEHICLE)
+    # Speed [m/s] at the turn's start (x = 0) of the fastest anchor of each.
+    at_turn = [float(np.max([np.interp(0.0, s[:, 0], s[:, 3]) for s in a.states])) for a in (fast, slow)]
+    assert at_turn[0] > 12.0 and at_turn[1] < 9.5
 
 
 def test_selected_plan_is_admissible_whenever_a_candidate_is(reference_scenes):
@@ -161,3 +202,24 @@ def test_warm_start_is_deterministic_and_reset_forgets():
     np.testing.assert_array_equal(first.trajectory.poses, InteractPlanner(FAST).plan(scene).trajectory.poses)
     a.reset()
     np.testing.assert_array_equal(a.plan(scene).trajectory.poses, first.trajectory.poses)
+
+
+def test_closed_loop_driver_counts_emergency_brakes_and_resets_the_planner():
+    """Stopped cars across both lanes 4 m ahead at 10 m/s: every candidate collides, so the step's plan is the
+    emergency stop, and the run's metadata counts it; a new driver resets the planner's memory."""
+    from interact.sim.engine import PlannerDriver
+
+    scene = _lane_change_scene(None)
+    ego = replace(scene.ego, speed=10.0)
+    n, h = 2, 21
+    cx = ego.x + _VEHICLE.front_length + 4.0 + 2.25
+    wall = Agents(("stopped_0", "stopped_1"), np.zeros(n, np.int8), np.full(n, 4.5), np.full(n, 1.8),
+                  np.full((n, h), cx), np.repeat(np.array([[0.0], [3.5]]), h, 1), np.zeros((n, h)),
+                  np.zeros((n, h)), np.zeros((n, h)), np.ones((n, h), bool))
+    planner = InteractPlanner(FAST)
+    driver = PlannerDriver(planner, scene.map, scene.route, scene.vehicle)
+    driver.step(state_from_ego(ego), wall, 0)
+    assert driver.metadata("ego_states", "reactive")["emergency_brakes"] == 1
+    assert planner._memory is not None
+    PlannerDriver(planner, scene.map, scene.route, scene.vehicle)
+    assert planner._memory is None

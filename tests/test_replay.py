@@ -213,19 +213,24 @@ def test_bench_recorded_suites(tmp_path):
     pytest.importorskip("commonroad", reason="needs the [commonroad] extra (commonroad-io)")
     from interact.bench.runner import OK, read_results, run_benchmark
 
-    suites = [f"commonroad:{CR_DIR}", f"av2:{AV2_DIR}"]
-    run_benchmark(suites, ["pdm-closed"], tmp_path, workers=0, limit=1, progress=False)
-    rows = read_results(tmp_path / "results.parquet")
+    # One known scene of ../shared/data/commonroad (the folder also holds files of other forms, e.g. map-only).
+    cr_dir = tmp_path / "commonroad"
+    cr_dir.mkdir()
+    (cr_dir / "FRA_Anglet-1_1_T-1.xml").symlink_to(Path(CR_DIR) / "FRA_Anglet-1_1_T-1.xml")
+    suites = [f"commonroad:{cr_dir}", f"av2:{AV2_DIR}"]
+    out = tmp_path / "out"
+    run_benchmark(suites, ["pdm-closed"], out, workers=0, limit=1, progress=False)
+    rows = read_results(out / "results.parquet")
     assert [(r["scenario_id"], r["suite"]) for r in rows] == [
         ("FRA_Anglet-1_1_T-1", suites[0]), ("0a1e6f0a-1817-4a98-b02e-db8c9327d151", suites[1])]
     for row in rows:
         assert row["status"] == OK and row["mode"] == NONREACTIVE and row["density"] == "recorded"
         assert row["goal_reached"] in (0.0, 1.0) and "lane_changes_to_goal" not in row
-        log = RunLog.load(tmp_path / "logs" / "pdm-closed" / row["scenario_id"])
+        log = RunLog.load(out / "logs" / "pdm-closed" / row["scenario_id"])
         assert row["score"] == pytest.approx(cls_score(log)["score"])  # goal_reached stays out of the score
-    config = json.loads((tmp_path / "config.json").read_text())
+    config = json.loads((out / "config.json").read_text())
     assert config["mode"] == "reactive" and config["seeds"] == {r["scenario_id"]: 0 for r in rows}
-    summary = json.loads((tmp_path / "summary.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
     assert "goal_reached" in summary["planners"]["pdm-closed"]["terms"]
 
 

@@ -76,10 +76,11 @@ is one scenario, run in log replay (``interact.sim.replay``)."""
 
 IDENTITY_COLUMNS = ("scenario_id", "suite", "type", "density", "behaviour", "seed", "planner", "mode")
 """The columns that name a row; the remaining columns are metrics, measurements (``timing_*``, ``overhead_*``,
-``worker_*``), diagnostics (``plan_consistency_*``), ``fallbacks``, ``status`` and ``error``."""
+``worker_*``), diagnostics (``plan_consistency_*``), ``fallbacks``, ``emergency_brakes`` (steps whose plan was the
+planner's emergency stop), ``status`` and ``error``."""
 PLAN_CONSISTENCY_COLUMNS = ("plan_consistency_2s_m", "plan_consistency_2s_p95_m")
 """The row's ``plan_consistency`` (mean, p95 [m]) at ``PLAN_CONSISTENCY_HORIZON_S`` = 2 s."""
-_NON_METRIC = (*IDENTITY_COLUMNS, "fallbacks", "status", "error")
+_NON_METRIC = (*IDENTITY_COLUMNS, "fallbacks", "emergency_brakes", "status", "error")
 _TIMING_PREFIXES = ("timing_", "overhead_", "worker_")  # measured, not scored: they differ from run to run
 _DIAGNOSTIC_PREFIXES = ("plan_consistency_",)  # deterministic but no score term: kept out of the term means
 
@@ -111,6 +112,10 @@ class _TimedPlanner:
         self.inner = inner
         self.name = getattr(inner, "name", type(inner).__name__)
         self.stages: dict[str, list[float]] = {"wall": []}
+
+    def reset(self) -> None:
+        if callable(getattr(self.inner, "reset", None)):
+            self.inner.reset()
 
     def plan(self, scene) -> PlanResult:
         t0 = time.perf_counter()
@@ -207,7 +212,8 @@ def run_task(task: Task) -> dict[str, Any]:
         overhead = log.metadata.get("overhead_ms", {})
         return {**_identity(task), **scores, **diagnostics, **(planner.columns() if planner else {}),
                 **{f"overhead_{k}_ms": float(v) for k, v in overhead.items()},
-                "fallbacks": int(log.metadata.get("fallbacks", 0)), "status": OK, "error": None}
+                "fallbacks": int(log.metadata.get("fallbacks", 0)),
+                "emergency_brakes": int(log.metadata.get("emergency_brakes", 0)), "status": OK, "error": None}
     except Exception:
         return failed_row(task, traceback.format_exc())
 

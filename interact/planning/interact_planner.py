@@ -248,7 +248,7 @@ class InteractPlanner:
         if cfg.plan_consistency:
             past = state0[None] if memory is None else np.concatenate([memory.past, state0[None]])
             self._memory = _Memory(scene.timestep, trajectory, choice.lane_id, choice.controls,
-                                   past[-cfg.comfort_history_steps:])
+                                   past[max(len(past) - cfg.comfort_history_steps, 0):])
         timings["selection"] = _ms(t)
         timings["total"] = _ms(t_start)
 
@@ -288,9 +288,10 @@ class InteractPlanner:
         """Tiered selection by the discrete PDM score of the executed candidates (``InteractConfig.strict_selection``).
 
         Candidates: the N refined plans (as extended 8 s references), their N anchors (their references), the
-        previous plan shifted by one step, and a controlled stop. Each is tracked from ``state0`` (with the
-        tracker's lags when ``execution_consistent``) and scored under the prediction of its own anchor (the
-        extra candidates under that of the anchor nearest to them)."""
+        previous plan re-timed to the ego (``plan_consistency``, ``shifted``) and two controlled stops
+        (``brake_candidate``). Each is tracked from ``state0`` (with the tracker's lags when
+        ``execution_consistent``) and scored under the prediction of its own anchor (the extra candidates under
+        that of the anchor nearest to them); the tiers, keys and the emergency rule are ``strict_selection``'s."""
         cfg, vehicle = self.config, scene.vehicle
         n, horizon, steps = len(refined), cfg.anchors.horizon, cfg.output_steps
         plans = [extend_plan(refined[i], refined_u[i], anchors.paths[i], steps, vehicle, cfg.lqr) for i in range(n)]

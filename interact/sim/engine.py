@@ -596,14 +596,19 @@ class PlannerDriver:
     """The planner's side of one closed-loop run, shared by ``closed_loop`` (SUMO drives the agents) and
     ``interact.sim.replay`` (recorded agents replay): each step builds the ``Scene`` (map, ego, agents, route),
     calls ``planner.plan`` and tracks the plan one DT with nuPlan's two-stage controller (``control.track``: LQR +
-    kinematic bicycle with actuator lags). It keeps what the ``RunLog`` reports: the fallback count, each step's
-    planned path and the simulation overhead. Mutable: one per run; ``lqr`` defaults to ``LQRConfig()``."""
+    kinematic bicycle with actuator lags). It keeps what the ``RunLog`` reports: the fallback and emergency-brake
+    counts, each step's planned path and the simulation overhead. Mutable: one per run; ``lqr`` defaults to
+    ``LQRConfig()``. A planner that keeps state across cycles (``reset()``, INTERACT's plan consistency) is reset
+    here, so one planner object can drive several runs."""
 
     def __init__(self, planner: Planner, road: RoadMap, route: Route, vehicle: VehicleParams,
                  lqr: LQRConfig | None = None):
         self.planner, self.road, self.route, self.vehicle = planner, road, route, vehicle
         self.lqr = LQRConfig() if lqr is None else lqr
+        if callable(getattr(planner, "reset", None)):
+            planner.reset()
         self.fallbacks = 0
+        self.emergency_brakes = 0
         self._plans: list[np.ndarray] = []
         self._overhead_s: list[float] = []
         self._planning_s = 0.0
@@ -619,6 +624,7 @@ class PlannerDriver:
         result = self.planner.plan(scene)
         self._planning_s = time.perf_counter() - t0
         self.fallbacks += bool(result.fell_back)
+        self.emergency_brakes += bool(result.extras.get("emergency_brake", False))
         self._plans.append(result.trajectory.poses[:PLAN_LOG_POSES, :2].astype(np.float32))
         _, states = track(state, result.trajectory.poses[None], self.vehicle, self.lqr, num_steps=1, lags=True)
         return states[0, 1].copy()
@@ -638,13 +644,14 @@ class PlannerDriver:
 
     def metadata(self, expert: str, mode: str) -> dict:
         """``RunLog.metadata``: the kind of ``expert``, the agents' ``mode`` (reactive / nonreactive), the planner's
-        name, the fallback count and the overhead [ms] p50 / p95 / max."""
+        name, the fallback and emergency-brake counts and the overhead [ms] p50 / p95 / max."""
         ms = 1e3 * np.array(self._overhead_s) if self._overhead_s else np.zeros(1)
         return {
             "expert": expert,
             "mode": mode,
             "planner": getattr(self.planner, "name", type(self.planner).__name__),
             "fallbacks": self.fallbacks,
+            "emergency_brakes": self.emergency_brakes,
             "overhead_ms": {"p50": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "max": float(ms.max())},
         }
 
