@@ -165,13 +165,14 @@ def test_only_signals_on_the_way_ahead_within_reach():
 
 
 # --------------------------------------------------------------------------------------------- PDM-Closed
-def _drive(scene: Scene, steps: int) -> np.ndarray:
-    """PDM-Closed in closed loop on the fixed ``scene`` (the engine's loop: plan, track one step with lags)."""
-    planner, state = PDMClosedPlanner(), state_from_ego(scene.ego)
+def _drive(scene: Scene, steps: int, planner=None) -> np.ndarray:
+    """A planner (default PDM-Closed) in closed loop on the fixed ``scene`` (the engine's loop: plan, track one step
+    with lags)."""
+    planner, state = planner or PDMClosedPlanner(), state_from_ego(scene.ego)
     states = [state]
-    for _ in range(steps):
+    for t in range(steps):
         ego = EgoState(*(float(v) for v in state))
-        result = planner.plan(dataclasses.replace(scene, ego=ego))
+        result = planner.plan(dataclasses.replace(scene, ego=ego, timestep=t))
         assert not result.fell_back
         _, rolled = track(state, result.trajectory.poses[None], scene.vehicle, num_steps=1, lags=True)
         state = rolled[0, 1].copy()
@@ -202,6 +203,21 @@ def test_pdm_closed_stops_at_a_red_line_in_closed_loop_and_drives_on_green():
     assert front.max() < LINE_X and LINE_X - front[-1] < 3.0  # at the line, not short of it
     assert red[-1, StateIndex.SPEED] < 0.1
     green = _drive(_scene("green", front_to_line=40.0, speed=10.0), 60)
+    assert _front_x(green[-1, [StateIndex.X, StateIndex.Y, StateIndex.HEADING]]) > LINE_X + 10.0
+
+
+def test_interact_stops_at_a_red_line_in_closed_loop_and_drives_on_green():
+    from interact.planning.cem import CEMConfig
+    from interact.planning.interact_planner import InteractConfig, InteractPlanner
+
+    def interact():
+        return InteractPlanner(InteractConfig(cem=CEMConfig(iterations=3)))
+
+    red = _drive(_scene("red", front_to_line=40.0, speed=10.0), 100, interact())
+    front = _front_x(red[:, [StateIndex.X, StateIndex.Y, StateIndex.HEADING]])
+    assert front.max() < LINE_X and LINE_X - front[-1] < 4.0
+    assert red[-1, StateIndex.SPEED] < 0.1
+    green = _drive(_scene("green", front_to_line=40.0, speed=10.0), 60, interact())
     assert _front_x(green[-1, [StateIndex.X, StateIndex.Y, StateIndex.HEADING]]) > LINE_X + 10.0
 
 
