@@ -29,7 +29,8 @@ Closed-loop additions (each an ``AnchorConfig`` switch; ``AnchorConfig.paper()``
 * ``one_lane_at_a_time``: the route lane beside the ego is a path only when it is the ego's lane or a
   neighbour (lane changes toward a goal two lanes away happen one lane at a time).
 * ``admissible_first``: farthest-point sampling runs over the admissible candidates (discrete PDM gates
-  pass under the forecast) first and fills up with the others only when fewer than N are admissible.
+  pass under the forecast) first and fills up with the others only when fewer than N are admissible;
+  ``lane_coverage`` seeds it with the best candidate of every lane.
 """
 
 from __future__ import annotations

@@ -1,5 +1,12 @@
 """The INTERACT planner (paper Sec. III): anchors -> anchor-conditioned prediction -> per-anchor
-trust-region iCEM -> argmax selection."""
+trust-region iCEM -> selection.
+
+``InteractConfig.paper()`` is the paper's literal algorithm (Eq. 11: argmax of the refined plans' continuous
+score). The default ``InteractConfig()`` keeps that pipeline and adds what closed loop showed it needs, each a
+switch documented at its field and measured in docs/planning.md: leader-aware anchors (``AnchorConfig``), the
+selection of ``_select_strict`` (discrete PDM tiers of each candidate as the tracker executes it, stops, a
+braking-aware safety forecast, a rear-gap check, comfort over the ego's past), plan consistency across the
+cycles of a run (``_Memory``) and red lights as stopped objects."""
 
 from __future__ import annotations
 
