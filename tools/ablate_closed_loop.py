@@ -30,6 +30,10 @@ VARIANTS = {
     "no-goal-lane-bonus": {"goal_lane_bonus": 0.0},
     "no-plan-consistency": {"plan_consistency": False},
     "constant-rate-anchors": {"anchors": "constant-rate"},
+    "no-rear-gap": {"rear_gap": None},
+    "no-brake-candidates": {"brake_candidate": False},
+    "no-comfort-penalty": {"discomfort_penalty": 0.0, "comfort_history_steps": 0},
+    "no-curvature-cap": {"anchors": "no-curvature-cap"},
 }
 """Variant name -> the ``InteractConfig`` fields it changes (None: ``InteractConfig.paper()``)."""
 
@@ -43,6 +47,9 @@ def make_config(variant: str):
         return InteractConfig.paper()
     if changes.get("anchors") == "constant-rate":
         changes = {**changes, "anchors": replace(AnchorConfig(), speed_model="constant-rate")}
+    elif changes.get("anchors") == "no-curvature-cap":  # neither the speed cap nor the turn-capped joins
+        changes = {**changes, "anchors": replace(AnchorConfig(), max_lateral_accel=0.0,
+                                                 join_max_heading_change=float("inf"))}
     return replace(InteractConfig(), **changes)
 
 
