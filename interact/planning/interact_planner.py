@@ -18,13 +18,13 @@ import numpy as np
 from interact.core.comfort import JERK_WINDOW, comfortable
 from interact.core.control import LQRConfig, track
 from interact.core.dynamics import rollout, state_from_ego, trajectory_from_states
-from interact.core.geometry import interpolate_polyline, project_to_polyline
+from interact.core.geometry import interpolate_polyline, project_to_polyline, wrap_angle
 from interact.core.timing import DT
 from interact.core.types import Scene, Trajectory, VehicleParams
 from interact.planning.anchors import AnchorConfig, AnchorSet, generate_anchors, speed_profile
 from interact.planning.cem import CEMConfig, refine
 from interact.planning.paths import current_lane
-from interact.planning.pdm_closed import braking_fallback, obstacles_from
+from interact.planning.pdm_closed import braking_fallback, braking_fallbacks, obstacles_from
 from interact.planning.result import PlanResult
 from interact.planning.safety import RearGapConfig, rear_gap_ok
 from interact.planning.score import (
@@ -312,11 +312,11 @@ class InteractPlanner:
             lanes.append(memory.lane_id)
             controls.append(None)
         if cfg.brake_candidate:
-            for decel in (cfg.emergency_decel, cfg.hard_brake_decel):
-                plans.append(braking_fallback(scene, vehicle, steps=steps, decel=decel, lqr=cfg.lqr))
-                kinds.append("brake")
-                lanes.append(here)
-                controls.append(None)
+            stops = braking_fallbacks(scene, vehicle, steps, (cfg.emergency_decel, cfg.hard_brake_decel), cfg.lqr)
+            plans += stops
+            kinds += ["brake"] * len(stops)
+            lanes += [here] * len(stops)
+            controls += [None] * len(stops)
         poses = np.stack([p.poses[: steps + 1] for p in plans])
         if cfg.execution_consistent:
             _, executed = track(state0, poses, vehicle, cfg.lqr, num_steps=horizon, lags=True)
@@ -442,7 +442,7 @@ def reference_trajectory(poses: np.ndarray, start: np.ndarray | None = None, ble
     poses = np.array(poses, dtype=float)
     if start is not None:
         offset = np.asarray(start, dtype=float) - poses[0]
-        offset[2] = np.arctan2(np.sin(offset[2]), np.cos(offset[2]))
+        offset[2] = wrap_angle(offset[2])
         weight = np.clip(1.0 - np.arange(len(poses)) / blend_steps, 0.0, 1.0)
         poses += weight[:, None] * offset
     step = np.hypot(*np.diff(poses[:, :2], axis=0).T) / DT

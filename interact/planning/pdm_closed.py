@@ -462,28 +462,41 @@ def braking_fallback(
     dynamically feasible. If even that fails, the bicycle model brakes open loop with the steering held.
     Never raises for a valid scene.
     """
+    return braking_fallbacks(scene, vehicle, steps, (decel,), lqr)[0]
+
+
+def braking_fallbacks(
+    scene: Scene, vehicle: VehicleParams | None = None, steps: int = 80, decels: tuple[float, ...] = (3.0,),
+    lqr: LQRConfig | None = None,
+) -> list[Trajectory]:
+    """``braking_fallback`` for several decelerations [m/s^2] at once: one lane look-up and one batched tracker
+    call (the tracker's rows are independent, so each equals its own ``braking_fallback``); the fallback of the
+    open-loop stop applies to all of them."""
     vehicle = vehicle or scene.vehicle
     lqr = lqr or LQRConfig()
-    v = _braking_speeds(scene.ego.speed, decel, steps)
+    speeds = [_braking_speeds(scene.ego.speed, decel, steps) for decel in decels]
     try:
         lane_id = current_lane(scene)
         lane = scene.map.lanes[lane_id]
         ego_xy = np.array([[scene.ego.x, scene.ego.y]])
         s_lane = max(float(project_to_polyline(ego_xy, lane.centerline, lane.arclength)[0][0]), 0.0)
-        travel = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT)])
-        xy, s = centerline_path(scene, lane_id, s_lane + travel[-1] + 10.0)
-        s_ego = float(project_to_polyline(ego_xy, xy, s)[0][0])
-        heading = path_headings(xy)
-        end = xy[-1] + (travel[-1] + 10.0) * np.array([np.cos(heading[-1]), np.sin(heading[-1])])
-        xy = np.concatenate([xy, end[None]])
-        s = np.append(s, s[-1] + travel[-1] + 10.0)
-        reference = sample_path(xy, s, s_ego + travel, np.append(heading, heading[-1]))
-        controls, states = track(state_from_ego(scene.ego), reference[None], vehicle, lqr, num_steps=steps)
+        references = []
+        for v in speeds:  # each stop's own path: the lane as far as it brakes, then straight on
+            travel = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * DT)])
+            reach = travel[-1] + 10.0
+            xy, s = centerline_path(scene, lane_id, s_lane + reach)
+            s_ego = float(project_to_polyline(ego_xy, xy, s)[0][0])
+            heading = path_headings(xy)
+            end = xy[-1] + reach * np.array([np.cos(heading[-1]), np.sin(heading[-1])])
+            xy = np.concatenate([xy, end[None]])
+            s = np.append(s, s[-1] + reach)
+            references.append(sample_path(xy, s, s_ego + travel, np.append(heading, heading[-1])))
+        controls, states = track(state_from_ego(scene.ego), np.stack(references), vehicle, lqr, num_steps=steps)
         if not np.isfinite(states).all():
             raise FloatingPointError("non-finite braking rollout")
-        return trajectory_from_states(states[0], controls[0])
+        return [trajectory_from_states(x, u) for x, u in zip(states, controls, strict=True)]
     except Exception:  # noqa: BLE001 - the fallback itself must not fail
-        return _straight_braking(scene, vehicle, steps, decel)
+        return [_straight_braking(scene, vehicle, steps, decel) for decel in decels]
 
 
 class PDMClosedPlanner:
