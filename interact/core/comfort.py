@@ -17,6 +17,8 @@ Comfortable iff every signal stays strictly within ``COMFORT_BOUNDS``.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.signal import savgol_filter
 
@@ -35,12 +37,24 @@ ACCEL_WINDOW, JERK_WINDOW, YAW_WINDOW, COMFORT_DECIMALS = 8, 15, 5, 8
 """Savitzky-Golay windows [steps] of nuPlan's state extractors and their rounding (§1.8 notes)."""
 
 
+@lru_cache(maxsize=256)
+def _savgol_matrix(length: int, window: int, polyorder: int, deriv: int, dt: float) -> np.ndarray:
+    """(N, N) the Savitzky-Golay filter of signals of length N as one matrix M, applied as ``signal @ M`` (row j of
+    M is the response to a unit impulse at sample j): the filter (interior convolution and 'interp' edge fits) is
+    linear in the signal, so filtering the identity gives it. Cached: the selection filters
+    the same lengths every cycle, and one matrix product is ~20x faster than ``savgol_filter``'s edge fits."""
+    matrix = savgol_filter(np.eye(length), window, polyorder, deriv=deriv, delta=dt, axis=-1)
+    matrix.setflags(write=False)
+    return matrix
+
+
 def _savgol(signal: np.ndarray, window: int, polyorder: int, deriv: int, dt: float) -> np.ndarray:
     # nuPlan caps the window at the signal length; a window must exceed the polynomial order.
     window = min(window, signal.shape[-1])
     if window <= polyorder:
         return np.zeros_like(signal) if deriv else signal
-    return np.round(savgol_filter(signal, window, polyorder, deriv=deriv, delta=dt, axis=-1), COMFORT_DECIMALS)
+    matrix = _savgol_matrix(signal.shape[-1], window, polyorder, deriv, float(dt))
+    return np.round(signal @ matrix, COMFORT_DECIMALS)
 
 
 def comfort_signals(states: np.ndarray, dt: float, rear_axle_to_center: float) -> dict[str, np.ndarray]:

@@ -312,7 +312,8 @@ class InteractPlanner:
             lanes.append(memory.lane_id)
             controls.append(None)
         if cfg.brake_candidate:
-            stops = braking_fallbacks(scene, vehicle, steps, (cfg.emergency_decel, cfg.hard_brake_decel), cfg.lqr)
+            stops = braking_fallbacks(scene, vehicle, steps, (cfg.emergency_decel, cfg.hard_brake_decel), cfg.lqr,
+                                      lane_id=here)
             plans += stops
             kinds += ["brake"] * len(stops)
             lanes += [here] * len(stops)

@@ -467,16 +467,17 @@ def braking_fallback(
 
 def braking_fallbacks(
     scene: Scene, vehicle: VehicleParams | None = None, steps: int = 80, decels: tuple[float, ...] = (3.0,),
-    lqr: LQRConfig | None = None,
+    lqr: LQRConfig | None = None, lane_id: str | None = None,
 ) -> list[Trajectory]:
-    """``braking_fallback`` for several decelerations [m/s^2] at once: one lane look-up and one batched tracker
-    call (the tracker's rows are independent, so each equals its own ``braking_fallback``); the fallback of the
-    open-loop stop applies to all of them."""
+    """``braking_fallback`` for several decelerations [m/s^2] at once: one lane look-up (skipped when the caller
+    passes the ego's ``current_lane`` as ``lane_id``) and one batched tracker call (the tracker's rows are
+    independent, so each equals its own ``braking_fallback``); the fallback of the open-loop stop applies to all
+    of them."""
     vehicle = vehicle or scene.vehicle
     lqr = lqr or LQRConfig()
     speeds = [_braking_speeds(scene.ego.speed, decel, steps) for decel in decels]
     try:
-        lane_id = current_lane(scene)
+        lane_id = current_lane(scene) if lane_id is None else lane_id
         lane = scene.map.lanes[lane_id]
         ego_xy = np.array([[scene.ego.x, scene.ego.y]])
         s_lane = max(float(project_to_polyline(ego_xy, lane.centerline, lane.arclength)[0][0]), 0.0)
