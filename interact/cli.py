@@ -1,4 +1,11 @@
-"""The ``interact`` command line."""
+"""The ``interact`` command line.
+
+Only the standard library (and ``interact.viz.names``, which is standard library too) is imported at module level:
+building the parser answers ``--help``, ``--version`` and argument errors, and must do so in well under a second,
+while the planner's modules pull in scipy and numba (~1.5 s) and the learned predictor torch. Each command imports
+what it needs when it runs. The names that options accept are therefore listed here; tests/test_cli.py checks them
+against the registries they mirror.
+"""
 
 from __future__ import annotations
 
@@ -7,23 +14,48 @@ import dataclasses
 import json
 import platform
 import sys
+import textwrap
+import time
 from pathlib import Path
 
-import numpy as np
-
 from interact import __version__
-from interact.core.errors import InvalidSceneError
-from interact.core.types import Scene
-from interact.io import SceneImportError
-from interact.planning.registry import BENCH_PLANNERS, PREDICTORS, SUMO_DRIVER, make_planner
-from interact.planning.result import PlanResult
-from interact.scenes.synthetic import load_reference_scene
+from interact.viz.names import TERM_LEGEND, term_header
 
 _SHARED_AV2 = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2"
 """The project's recorded Argoverse 2 scenes (../shared/data/av2 beside the repository), where present."""
 
+PLANNERS = ("interact", "pdm-closed")
+"""``interact.planning.registry.PLANNERS``: the planners that plan a scene (``plan``, ``latency``)."""
+SUMO_DRIVER = "idm"
+"""``interact.planning.registry.SUMO_DRIVER``: SUMO's own driver, a planner only in the closed-loop simulator."""
+BENCH_PLANNERS = (SUMO_DRIVER, *PLANNERS)
+"""``interact.planning.registry.BENCH_PLANNERS``: what ``bench --planner`` accepts."""
+PREDICTORS = ("cv", "smart", "smart-uncond")
+"""``interact.planning.registry.PREDICTORS``' names: constant velocity, the learned model conditioned on the
+ego's anchor, and unconditioned."""
+DEFAULT_TIMEOUT_S = 900.0
+"""``interact.bench.runner.DEFAULT_TIMEOUT_S`` [s]."""
+EXTRAS = {"torch": "smart", "imageio": "mp4", "imageio_ffmpeg": "mp4", "ray": "ray", "commonroad": "commonroad"}
+"""Top-level module -> the optional extra of pyproject.toml that installs it."""
+SCORE_TERMS = ("total", "no_collision", "drivable_area", "driving_direction", "progress", "ttc", "comfort",
+               "speed_limit")
+"""The per-candidate score terms of ``interact plan``'s table, in column order."""
+SCORE_HEADERS = {"no_collision": "collision", "drivable_area": "drivable", "driving_direction": "direction",
+                 "ttc": "TTC", "speed_limit": "speed-lim"}
+"""Short headers of ``SCORE_TERMS`` (the rest are their own header)."""
+SCORE_LEGEND = ("Per candidate plan (* = the one executed), PDM-score terms in [0, 1]: total: the score it is ranked "
+                "by; collision: no collision; drivable: drivable-area compliance; direction: driving-direction "
+                "compliance; progress: progress relative to the best candidate; TTC: time to collision within "
+                "bound; comfort: comfortable; speed-lim: speed-limit compliance.")
+
+
+def _wrapped(text: str, indent: str = "  ") -> str:
+    return textwrap.fill(text, width=118, initial_indent=indent, subsequent_indent=indent)
+
 
 def _jsonable(value):
+    import numpy as np
+
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
         return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, dict):
@@ -40,8 +72,10 @@ def _jsonable(value):
     return value
 
 
-def result_to_json(result: PlanResult, planner, scene_path: str, seed: int) -> dict:
-    """The JSON document of ``interact plan --json``."""
+def result_to_json(result, planner, scene_path: str, seed: int, first_cycle_ms: dict | None = None) -> dict:
+    """The JSON document of ``interact plan --json`` for ``result`` (a ``PlanResult``). ``timings_ms`` are those of
+    a warm cycle; ``first_cycle_timings_ms`` (when given) those of the process's first, which loads (after
+    installing: compiles) the numba kernels."""
     traj = result.trajectory
     return {
         "interact_version": __version__,
@@ -62,12 +96,15 @@ def result_to_json(result: PlanResult, planner, scene_path: str, seed: int) -> d
         },
         "scores": _jsonable(result.scores),
         "timings_ms": _jsonable(result.timings_ms),
+        "first_cycle_timings_ms": _jsonable(first_cycle_ms),
         "anchor_labels": _jsonable(result.extras.get("anchor_labels")),
     }
 
 
-def summary(result: PlanResult, scene: Scene, planner_name: str) -> str:
-    """Human-readable summary of one planning cycle."""
+def summary(result, scene, planner_name: str, first_cycle_ms: dict | None = None) -> str:
+    """Human-readable summary of one planning cycle (``result``: a ``PlanResult`` of ``scene``): the candidates'
+    score table with its legend, the plan, and the timings of this (warm) cycle and, when given, of the process's
+    first cycle ``first_cycle_ms``."""
     lines = [
         f"planner {planner_name}: {scene.agents.num} agents, ego at ({scene.ego.x:.1f}, {scene.ego.y:.1f}) m, "
         f"{scene.ego.speed:.1f} m/s",
@@ -75,15 +112,16 @@ def summary(result: PlanResult, scene: Scene, planner_name: str) -> str:
     if result.fell_back:
         lines.append(f"FELL BACK to controlled braking: {result.error}")
     labels = result.extras.get("anchor_labels")
-    terms = ["total", "no_collision", "drivable_area", "driving_direction", "progress", "ttc", "comfort", "speed_limit"]
-    terms = [t for t in terms if t in result.scores]
+    terms = [t for t in SCORE_TERMS if t in result.scores]
     if terms:
-        lines.append("  candidate  " + " ".join(f"{t[:11]:>11}" for t in terms) + "  label")
+        heads = [SCORE_HEADERS.get(t, t) for t in terms]
+        lines.append("  candidate " + " ".join(f"{h:>9}" for h in heads) + "  label")
         for k in range(len(result.scores[terms[0]])):
             mark = "*" if k == result.selected else " "
             label = labels[k] if labels is not None and k < len(labels) else ""
-            row = " ".join(f"{float(result.scores[t][k]):11.3f}" for t in terms)
-            lines.append(f"  {mark}{k:8d}  {row}  {label}")
+            row = " ".join(f"{float(result.scores[t][k]):9.3f}" for t in terms)
+            lines.append(f"  {mark}{k:8d} {row}  {label}")
+        lines.append(_wrapped(SCORE_LEGEND))
     traj = result.trajectory
     end = traj.poses[40] if len(traj.poses) > 40 else traj.poses[-1]
     lines.append(
@@ -91,7 +129,11 @@ def summary(result: PlanResult, scene: Scene, planner_name: str) -> str:
         f"speed {traj.speed[min(40, len(traj.speed) - 1)]:.1f} m/s; accel range [{traj.acceleration.min():.2f}, "
         f"{traj.acceleration.max():.2f}] m/s^2"
     )
-    lines.append("timings: " + ", ".join(f"{k} {v:.1f} ms" for k, v in result.timings_ms.items()))
+    lines.append("timings (warm cycle): " + ", ".join(f"{k} {v:.1f} ms" for k, v in result.timings_ms.items()))
+    if first_cycle_ms is not None:
+        lines.append(f"first cycle of this process: total {first_cycle_ms.get('total', float('nan')):.1f} ms (it "
+                     f"loads the compiled kernels, and compiles them once after installing; `interact latency` "
+                     f"measures warm cycles)")
     return "\n".join(lines)
 
 
@@ -101,15 +143,41 @@ def _usage_error(message: str) -> int:
     return 2
 
 
-def _sim_only(planner: str) -> str:
-    return (f"--planner {planner}: {SUMO_DRIVER} is SUMO's own driver and exists only in the closed-loop "
-            f"simulator (interact bench --planner {SUMO_DRIVER}), not for planning a scene")
+def _scene_planner(text: str) -> str:
+    """``--planner`` of ``plan`` / ``latency``: a planner that plans a scene; SUMO's driver is named as the
+    simulator's only."""
+    if text == SUMO_DRIVER:
+        raise argparse.ArgumentTypeError(
+            f"{SUMO_DRIVER} is SUMO's own driver and exists only in the closed-loop simulator "
+            f"(interact bench --planner {SUMO_DRIVER}), not for planning a scene (choose from {', '.join(PLANNERS)})")
+    return text
+
+
+def _load_scene(path: str):
+    """The scene file at ``path``; a recording (CommonRoad XML, an AV2 folder) is named as one, with the command
+    that converts it. Raises ``InvalidSceneError``."""
+    from interact.core.errors import InvalidSceneError
+    from interact.core.types import Scene
+
+    try:
+        return Scene.load(path)
+    except InvalidSceneError as exc:
+        p = Path(path)
+        if p.is_dir() or p.suffix.lower() == ".xml":
+            source, what = ("av2", "DIR") if p.is_dir() else ("commonroad", "FILE.xml")
+            raise InvalidSceneError("file", path, f"is a recording, not a scene file: convert it first with "
+                                    f"`interact import {source} {what} -o scene.json`, then "
+                                    f"`interact plan scene.json`") from exc
+        raise
 
 
 def _cmd_plan(args) -> int:
-    if args.planner == SUMO_DRIVER:
-        return _usage_error(_sim_only(args.planner))
-    scene = Scene.load(args.scene)
+    from interact.planning.registry import make_planner
+
+    scene = _load_scene(args.scene)
+    # The first cycle of a process loads (after installing: compiles) the numba kernels; a second, fresh planner
+    # with the same seed plans the same result warm, and its timings are the ones reported.
+    first = make_planner(args.planner, predictor=args.predictor, seed=args.seed).plan(scene)
     planner = make_planner(args.planner, predictor=args.predictor, seed=args.seed)
     result = planner.plan(scene)
     if args.png:
@@ -118,23 +186,39 @@ def _cmd_plan(args) -> int:
         render_plan(scene, result, args.png, title=f"{args.scene} - {planner.name}")
         print(f"wrote {args.png}", file=sys.stderr)
     if args.json:
-        print(json.dumps(result_to_json(result, planner, str(args.scene), args.seed)))
+        print(json.dumps(result_to_json(result, planner, str(args.scene), args.seed, first.timings_ms)))
     else:
         print(f"scene {args.scene}")
-        print(summary(result, scene, planner.name))
+        print(summary(result, scene, planner.name, first.timings_ms))
     return 0
+
+
+def _prepare_kernels() -> None:
+    """Compile (the first run after installing) or load the numba kernels in this process, announced with how long
+    each takes, before benchmark workers start: they then load the cache instead of each compiling it at once."""
+    from interact.planning.registry import make_planner
+    from interact.scenes.synthetic import load_reference_scene
+
+    print("preparing the planners' compiled kernels (the first run after installing compiles them, about 20 s on a "
+          "2-core machine; later runs load them in about 2 s) ...", end=" ", file=sys.stderr, flush=True)
+    start = time.perf_counter()
+    scene = load_reference_scene()
+    for name in PLANNERS:
+        make_planner(name).plan(scene)
+    print(f"ready in {time.perf_counter() - start:.0f} s", file=sys.stderr, flush=True)
 
 
 def _cmd_demo(args) -> int:
     from interact.bench.runner import run_benchmark
 
     print("INTERACT and PDM-Closed in closed loop on SUMO: six lane-change scenarios (the ego's lane ends; "
-          "its goal lane is one or two lanes away), 20 s each, reactive traffic.\n")
+          "its goal lane is one or two lanes away), 20 s each, reactive traffic.", flush=True)
+    _prepare_kernels()
     summary = run_benchmark(["demo"], ["interact", "pdm-closed"], args.out, predictor="cv", workers=args.workers)
     _print_summary(summary, args.out)
     from interact.viz.report import write_demo_outputs
 
-    page, video = write_demo_outputs(args.out)
+    page, video = write_demo_outputs(args.out, progress=True)
     print(f"report: {page}" + (f"\nvideo: {video}" if video is not None else ""))
     return 0
 
@@ -145,6 +229,13 @@ def _video_count(text: str) -> int:
         return -1
     if not text.isdigit():
         raise argparse.ArgumentTypeError(f"expected a count or 'all', got {text!r}")
+    return int(text)
+
+
+def _positive(text: str) -> int:
+    """An integer >= 1 (``--stride``, ``--repeat``)."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
     return int(text)
 
 
@@ -163,18 +254,21 @@ def _cmd_render(args) -> int:
         return _usage_error("render: name RUN_DIR (a benchmark output folder or a run log's folder), or pass --bench")
     from interact.sim.log import InvalidRunLogError, RunLog
     from interact.viz.runs import RunLookupError, find_run_log, video_path
-    from interact.viz.video import FORMATS, VideoConfig, write_video
+    from interact.viz.video import FORMATS, VideoConfig, default_format, write_video
 
-    fmt = args.format or (Path(args.output).suffix.lstrip(".").lower() if args.output else "mp4")
+    fmt = args.format or (Path(args.output).suffix.lstrip(".").lower() if args.output else default_format())
     if fmt not in FORMATS:
         return _usage_error(f"render: unknown video format {fmt!r} (known: {', '.join(FORMATS)})")
     try:
         path, planner = find_run_log(args.run_dir, args.scenario, args.planner)
         log = RunLog.load(path)
+        if args.scenario is not None and log.scenario_id != args.scenario:
+            return _usage_error(f"render: {path.parent} is the run log of {log.scenario_id!r}, not of "
+                                f"{args.scenario!r}")
         out = Path(args.output) if args.output else (
             path.parent / f"video.{fmt}" if path.parent == Path(args.run_dir) else
             video_path(args.run_dir, planner, path.parent.name, fmt))
-        frames = write_video(log, out, fmt, VideoConfig(stride=args.stride))
+        frames = write_video(log, out, fmt, VideoConfig(stride=args.stride), progress=True)
     except (RunLookupError, InvalidRunLogError) as exc:
         return _usage_error(str(exc))
     plans = "" if log.plan_xy is not None else " (a version-1 log: no plans recorded)"
@@ -188,26 +282,29 @@ def _cmd_report(args) -> int:
     from interact.viz.runs import RunLookupError
 
     try:
-        page = build_report(args.results_dir, args.output, videos=args.videos, video_format=args.format)
+        page = build_report(args.results_dir, args.output, videos=args.videos, video_format=args.format,
+                            progress=True)
     except (RunLookupError, InvalidRunLogError) as exc:
         return _usage_error(str(exc))
-    print(f"wrote {page}")
+    assets = page.with_name(f"{page.stem}_files")
+    side = (f" and its videos in {assets}/ (keep the folder beside the page)" if assets.is_dir() else
+            " (no videos: pass --videos N to render some)")
+    print(f"wrote {page}{side}")
     return 0
 
 
 def _cmd_latency(args) -> int:
     from interact.bench.latency import measure_latency
+    from interact.scenes.synthetic import load_reference_scene
 
-    if args.planner == SUMO_DRIVER:
-        return _usage_error(_sim_only(args.planner))
-    scene = Scene.load(args.scene) if args.scene else load_reference_scene()
+    scene = _load_scene(args.scene) if args.scene else load_reference_scene()
     out = measure_latency(scene, args.planner, args.predictor, repeat=args.repeat, seed=args.seed,
                           progress=not args.json)
     out["machine"] = {"python": platform.python_version(), "processor": platform.processor() or platform.machine()}
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"{args.planner} ({args.predictor}) on {out['num_agents']} agents, {args.repeat} runs:")
+    print(f"{args.planner} ({args.predictor}) on {out['num_agents']} agents, {args.repeat} warm runs:")
     for key in ("total", "anchors", "prediction", "refinement", "selection"):
         if f"{key}_ms" in out:
             print(f"  {key:<11} median {out[key + '_ms']:7.1f} ms   p95 {out[key + '_p95_ms']:7.1f} ms")
@@ -227,12 +324,18 @@ def _cmd_latency(args) -> int:
 
 
 def _cmd_bench(args) -> int:
-    from interact.bench.runner import run_benchmark
+    from interact.bench.runner import read_results, run_benchmark
 
     planners = args.planner.split(",")
     unknown = [p for p in planners if p not in BENCH_PLANNERS]
     if unknown:
         return _usage_error(f"--planner: unknown {', '.join(unknown)} (known: {', '.join(BENCH_PLANNERS)})")
+    results = Path(args.out) / "results.parquet"
+    earlier = {}
+    if args.resume and results.is_file():
+        earlier = {(r["scenario_id"], r["planner"]): r for r in read_results(results)}
+        print(f"--resume: {len(earlier)} earlier runs in {results} (the finished ones of this request are kept)",
+              file=sys.stderr)
     try:
         summary = run_benchmark(args.suite.split(","), planners, args.out, predictor=args.predictor,
                                 workers=args.workers, limit=args.limit, resume=args.resume, timeout=args.timeout,
@@ -240,6 +343,11 @@ def _cmd_bench(args) -> int:
     except ValueError as exc:  # a bad request (suite, workers, timeout, Ray missing): nothing was run
         return _usage_error(str(exc))
     _print_summary(summary, args.out)
+    if args.resume:
+        rows = read_results(results) if results.is_file() else []
+        # A row kept from the earlier results is the same row; a re-run one differs at least in its timings.
+        kept = sum(earlier.get((r["scenario_id"], r["planner"])) == r for r in rows)
+        print(f"--resume: {kept} finished runs kept, {len(rows) - kept} run now ({len(rows)} in all)")
     return 0
 
 
@@ -285,19 +393,30 @@ def _cmd_scenarios_export(args) -> int:
 def _cmd_import(args) -> int:
     """``interact import commonroad|av2 PATH -o SCENE``: the recording's scene at its current step, as a scene
     file; a bad recording raises ``SceneImportError`` (exit 2)."""
+    path = Path(args.path)
+    if not path.exists():
+        return _usage_error(f"import {args.source}: {path} does not exist")
     if args.source == "commonroad":
+        if path.is_dir():
+            found = sorted(p.name for p in path.glob("*.xml"))
+            shown = ", ".join(found[:5]) + (", ..." if len(found) > 5 else "")
+            return _usage_error(f"import commonroad: {path} is a folder; name one CommonRoad .xml file in it"
+                                + (f" ({shown})" if found else " (it holds none)"))
         from interact.io.commonroad import import_commonroad
 
-        imported = import_commonroad(args.path, **({} if args.step is None else {"ego_time_step": args.step}))
+        imported = import_commonroad(path, **({} if args.step is None else {"ego_time_step": args.step}))
     else:
+        if not path.is_dir():
+            return _usage_error(f"import av2: {path} is a file; name the scenario's folder (scenario_*.parquet + "
+                                f"log_map_archive_*.json)")
         from interact.io.av2 import import_av2
 
-        imported = import_av2(args.path, **({} if args.step is None else {"current_step": args.step}))
+        imported = import_av2(path, **({} if args.step is None else {"current_step": args.step}))
     scene = imported.scene
-    path = scene.save(args.out)
-    print(f"wrote {path}: {len(scene.map.lanes)} lanes, {scene.agents.num} agents at step {scene.timestep} "
+    written = scene.save(args.out)
+    print(f"wrote {written}: {len(scene.map.lanes)} lanes, {scene.agents.num} agents at step {scene.timestep} "
           f"({imported.recorded.num} recorded over {imported.recorded.history_len} steps), route of "
-          f"{len(scene.route.lane_ids)} lanes; plan it with: interact plan {path}")
+          f"{len(scene.route.lane_ids)} lanes; plan it with: interact plan {written}")
     return 0
 
 
@@ -365,14 +484,18 @@ def _cmd_predict_eval(args) -> int:
 
 
 def _print_summary(summary: dict, out: str) -> None:
-    """The benchmark's score table per planner and suite, its failures and where the outputs are."""
-    terms = sorted({t for doc in summary["planners"].values() for t in doc["terms"]})
-    print(f"{'planner':<12} {'runs':>4} {'failed':>6} {'score':>6}  " + " ".join(f"{t[:12]:>12}" for t in terms))
+    """The benchmark's score table per planner and suite with the legend of its columns, its failures and where
+    the outputs are."""
+    terms = list(dict.fromkeys(t for doc in summary["planners"].values() for t in doc["terms"]))
+    heads = [term_header(t) for t in terms]
+    print(f"{'planner':<12} {'runs':>4} {'failed':>6} {'score':>6}  " + " ".join(f"{h:>9}" for h in heads))
     for name, doc in summary["planners"].items():
-        values = " ".join(f"{doc['terms'].get(t, float('nan')):12.3f}" for t in terms)
+        values = " ".join(f"{doc['terms'].get(t, float('nan')):9.3f}" for t in terms)
         print(f"{name:<12} {doc['scenarios']:>4} {doc['failed']:>6} {doc['score']:6.3f}  {values}")
         for suite, sub in doc["by_suite"].items():
             print(f"  {suite:<10} {sub['scenarios']:>4} {sub['failed']:>6} {sub['score']:6.3f}")
+    if terms:
+        print(_wrapped("Columns: means over the runs of each planner (indented rows: per suite). " + TERM_LEGEND))
     for failure in summary["failures"]:
         print(f"FAILED {failure['planner']} on {failure['scenario_id']}: {failure['error'].strip().splitlines()[-1]}")
     if summary.get("worker_peak_rss_mb") is not None:
@@ -380,87 +503,151 @@ def _print_summary(summary: dict, out: str) -> None:
     print(f"outputs in {out}: results.parquet, summary.json, config.json, logs/<planner>/<scenario>/")
 
 
+def _versions() -> str:
+    """``--version``: interact's and Python's, and those of the simulator and compute packages, read from the
+    installed packages' metadata (no import: it answers as fast as ``--help``)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    def of(dist: str) -> str:
+        try:
+            return version(dist)
+        except PackageNotFoundError:
+            return "not installed"
+
+    torch = of("torch")
+    return (f"interact {__version__} (Python {platform.python_version()})\n"
+            f"SUMO {of('eclipse-sumo')} (eclipse-sumo; libsumo {of('libsumo')})\n"
+            f"numba {of('numba')}, numpy {of('numpy')}\n"
+            f"torch {torch}" + (" (only the learned predictor needs it: pip install 'interact[smart]')"
+                                if torch == "not installed" else ""))
+
+
+class _VersionAction(argparse.Action):
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(_versions())
+        parser.exit()
+
+
+class _HelpFormatter(argparse.HelpFormatter):
+    """Appends each option's default to its help, unless the help states it already or there is none to state."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        # Identity, not equality: a default of 0 is stated (0 == False).
+        unstated = action.default is None or action.default is False or action.default is argparse.SUPPRESS
+        if unstated or action.required or "default" in text or not action.option_strings:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
 def build_parser() -> argparse.ArgumentParser:
-    from interact.bench.runner import DEFAULT_TIMEOUT_S
+    """The parser of every command; it imports nothing beyond the standard library."""
+    parser = argparse.ArgumentParser(
+        prog="interact", formatter_class=_HelpFormatter,
+        description="INTERACT interactive motion planner: plan scenes, run closed-loop SUMO benchmarks against "
+                    "PDM-Closed, and draw what the planner saw. Start with `interact demo`.",
+        epilog="`interact COMMAND --help` describes each command's options.")
+    parser.add_argument("--version", action=_VersionAction, help="print the versions of interact, SUMO, numba and "
+                        "torch, then exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    parser = argparse.ArgumentParser(prog="interact", description="INTERACT interactive motion planner")
-    parser.add_argument("--version", action="version", version=__version__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    def command(name: str, help: str, description: str | None = None) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help, description=description or help, formatter_class=_HelpFormatter)
 
-    p = sub.add_parser("plan", help="plan one scene file and print the result")
-    p.add_argument("scene", help="scene file (docs/scene-format.md)")
-    p.add_argument("--planner", choices=BENCH_PLANNERS, default="interact")
-    p.add_argument("--predictor", choices=sorted(PREDICTORS), default="cv")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true", help="print JSON instead of a summary")
-    p.add_argument("--png", default=None, help="also draw a bird's-eye view of the cycle to this PNG file")
+    p = command("plan", "plan one scene file and print the candidates' scores, the plan and its timings",
+                "Plan one scene file (docs/scene-format.md; a recording first goes through `interact import`). "
+                "Prints the candidates' score terms, the plan and the timings of a warm cycle and of the process's "
+                "first (which loads, and after installing compiles, the numba kernels).")
+    p.add_argument("scene", help="scene file (.json; e.g. interact/scenes/data/reference.json)")
+    p.add_argument("--planner", type=_scene_planner, choices=PLANNERS, default="interact", help="the planner")
+    p.add_argument("--predictor", choices=PREDICTORS, default="cv",
+                   help="INTERACT's predictor: constant velocity, or the learned model conditioned on each anchor "
+                        "(smart) or not (smart-uncond; both need torch)")
+    p.add_argument("--seed", type=int, default=0, help="seed of INTERACT's CEM sampling")
+    p.add_argument("--json", action="store_true", help="print JSON (trajectory, scores, timings, config) instead "
+                   "of the summary")
+    p.add_argument("--png", default=None, metavar="FILE", help="also draw a bird's-eye view of the cycle to this PNG")
     p.set_defaults(func=_cmd_plan)
 
-    p = sub.add_parser("demo", help="INTERACT vs PDM-Closed in closed loop on six SUMO lane-change scenarios")
-    p.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
-    p.add_argument("--workers", type=int, default=None, help="parallel scenarios (default: CPU count)")
+    p = command("demo", "INTERACT vs PDM-Closed in closed loop on six SUMO lane-change scenarios, with a report and "
+                "a video", "The README's main job: INTERACT and PDM-Closed on six lane-change scenarios in SUMO "
+                "(several minutes on 2 cores; the first run after installing also compiles the kernels, ~20 s). "
+                "Writes results, a report.html and one video to --out.")
+    p.add_argument("--out", default="out/demo", help="output folder")
+    p.add_argument("--workers", type=int, default=None, help="parallel scenarios (default: the CPU count)")
     p.set_defaults(func=_cmd_demo)
 
-    p = sub.add_parser("render", help="closed-loop video (GIF / MP4) of one scenario from stored run logs")
+    p = command("render", "closed-loop video (GIF / MP4) of one scenario from stored run logs")
     p.add_argument("run_dir", nargs="?", default=None,
                    help="benchmark output folder (logs/<planner>/<scenario>/) or one run log's folder")
     p.add_argument("--scenario", default=None, help="scenario id (required for a benchmark folder)")
     p.add_argument("--planner", default=None, help="planner whose run to show (default: the first that ran it)")
-    p.add_argument("--format", choices=("gif", "mp4"), default=None, help="default: from -o, else mp4")
+    p.add_argument("--format", choices=("gif", "mp4"), default=None,
+                   help="video format (default: from -o's suffix, else mp4 where the [mp4] extra is installed, "
+                        "else gif)")
     p.add_argument("-o", "--output", default=None,
                    help="video file (default: RUN_DIR/videos/<planner>/<scenario>.<format>, where the report looks)")
-    p.add_argument("--stride", type=int, default=1, help="show every N-th step (default 1: real time at 10 fps)")
-    p.add_argument("--bench", action="store_true", help="print the median ms per frame of the view and of a video "
-                   "frame at --agents agents instead")
-    p.add_argument("--agents", type=int, default=40, help="agents in view for --bench (default 40)")
-    p.add_argument("--repeat", type=int, default=20, help="frames timed per picture for --bench (default 20)")
+    p.add_argument("--stride", type=_positive, default=1, help="show every N-th logged step (1: real time at "
+                   "10 fps)")
+    p.add_argument("--bench", action="store_true", help="instead of a video, print the median ms per frame of the "
+                   "bird's-eye view and of a video frame at --agents agents")
+    p.add_argument("--agents", type=int, default=40, help="agents in view for --bench")
+    p.add_argument("--repeat", type=_positive, default=20, help="frames timed per picture for --bench")
     p.set_defaults(func=_cmd_render)
 
-    p = sub.add_parser("report", help="self-contained HTML report of a benchmark output folder")
+    p = command("report", "HTML report of a benchmark output folder (tables, videos, failures, timings, plots)")
     p.add_argument("results_dir", help="benchmark output folder (results.parquet, config.json, logs/, videos/)")
     p.add_argument("-o", "--output", default=None, help="HTML file (default: RESULTS_DIR/report.html); its videos "
-                   "go to <stem>_files/ beside it")
-    p.add_argument("--videos", type=_video_count, default=0,
+                   "are copied to <stem>_files/ beside it")
+    p.add_argument("--videos", type=_video_count, default=0, metavar="N|all",
                    help="render this many missing videos from the run logs first, or 'all' (default 0)")
-    p.add_argument("--format", choices=("gif", "mp4"), default="mp4", help="format of rendered videos (default mp4)")
+    p.add_argument("--format", choices=("gif", "mp4"), default="mp4", help="format of the videos rendered")
     p.set_defaults(func=_cmd_report)
 
-    p = sub.add_parser("latency", help="per-stage planning latency on the reference scene")
-    p.add_argument("--planner", choices=BENCH_PLANNERS, default="interact")
-    p.add_argument("--predictor", choices=sorted(PREDICTORS), default="cv")
-    p.add_argument("--repeat", type=int, default=30)
-    p.add_argument("--seed", type=int, default=0)
+    p = command("latency", "per-stage planning latency (median, p95) on the reference scene, with PDM-Closed's "
+                "in the same process")
+    p.add_argument("--planner", type=_scene_planner, choices=PLANNERS, default="interact", help="the planner timed")
+    p.add_argument("--predictor", choices=PREDICTORS, default="cv", help="INTERACT's predictor (see `plan`)")
+    p.add_argument("--repeat", type=_positive, default=30, help="timed warm cycles per planner")
+    p.add_argument("--seed", type=int, default=0, help="seed of INTERACT's CEM sampling")
     p.add_argument("--scene", default=None, help="scene file (default: the reference scene)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.set_defaults(func=_cmd_latency)
 
-    p = sub.add_parser("bench", help="closed-loop SUMO benchmark of planners on scenario suites")
-    p.add_argument("--suite", required=True, help="suite name(s), comma separated (lane-change, smoke, ...)")
+    p = command("bench", "closed-loop SUMO benchmark of planners on scenario suites")
+    p.add_argument("--suite", required=True, help="suite name(s), comma separated (`interact scenarios list`; "
+                   "commonroad:DIR / av2:DIR replay recordings)")
     p.add_argument("--planner", required=True,
                    help=f"planner name(s), comma separated ({', '.join(BENCH_PLANNERS)}; {SUMO_DRIVER}: SUMO's driver)")
-    p.add_argument("--predictor", choices=sorted(PREDICTORS), default="cv")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPUs; 0: sequential)")
+    p.add_argument("--predictor", choices=PREDICTORS, default="cv", help="INTERACT's predictor (see `plan`)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: the CPU count; 0: "
+                   "sequential, in this process)")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
-                   help="run on Ray (extra [ray]): a local instance with --workers CPUs, or connect to ADDRESS")
+                   help="run on Ray (extra [ray]): a local instance with --workers CPUs, or the cluster at ADDRESS")
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
-                   help=f"seconds a task may run before it is killed, a failed row (default {DEFAULT_TIMEOUT_S:g})")
+                   help="seconds a task may run before it is killed and recorded as failed")
     p.add_argument("--mode", choices=("reactive", "nonreactive"), default="reactive",
                    help="SUMO agents react to the ego, or replay the expert run (recorded suites always replay)")
-    p.add_argument("--limit", type=int, default=None, help="run only the first N scenarios of each suite")
-    p.add_argument("--resume", action="store_true", help="skip the scenarios already finished in --out")
-    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--limit", type=int, default=None, help="run only the first N scenarios of each suite "
+                   "(default: all)")
+    p.add_argument("--resume", action="store_true", help="keep the finished runs in --out and run the rest; says "
+                   "how many were kept")
+    p.add_argument("--out", default="out/bench", help="output folder")
     p.set_defaults(func=_cmd_bench)
 
-    p = sub.add_parser("compare", help="paired per-scenario score difference of a planner and a baseline, with "
-                       "a 95 % bootstrap interval, per suite")
+    p = command("compare", "paired per-scenario score difference of a planner and a baseline, with a 95 %% "
+                "bootstrap interval, per suite")
     p.add_argument("results_dirs", nargs="+", metavar="RESULTS_DIR",
                    help="interact bench output folder(s); each planner's rows come from the first one that has it")
     p.add_argument("--baseline", required=True, help="the planner compared against (e.g. pdm-closed)")
-    p.add_argument("--planner", default="interact", help="the planner compared (default: interact)")
+    p.add_argument("--planner", default="interact", help="the planner compared")
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.set_defaults(func=_cmd_compare)
 
-    p = sub.add_parser("import", help="import a recorded scene (CommonRoad XML, Argoverse 2) to a scene file")
+    p = command("import", "import a recorded scene (CommonRoad XML, Argoverse 2) to a scene file")
     p.add_argument("source", choices=("commonroad", "av2"), help="the recording's format")
     p.add_argument("path", help="CommonRoad: the .xml file; av2: the scenario folder (scenario_*.parquet + map JSON)")
     p.add_argument("-o", "--out", required=True, help="scene file to write (.json; docs/scene-format.md)")
@@ -468,77 +655,99 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the scene's current recording step (default: the planning problem's / AV2's step 49)")
     p.set_defaults(func=_cmd_import)
 
-    p = sub.add_parser("scenarios", help="list the benchmark's scenarios or export one's first frame as a scene")
-    scen = p.add_subparsers(dest="action", required=True)
-    q = scen.add_parser("list", help="id, type, density, behaviour, seed and duration of each scenario")
+    p = command("scenarios", "list the benchmark's scenarios or export one's first frame as a scene")
+    scen = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    q = scen.add_parser("list", help="id, type, density, behaviour, seed and duration of each scenario",
+                        formatter_class=_HelpFormatter)
     q.add_argument("--suite", default=None, help="only this suite (default: all)")
-    q.add_argument("--json", action="store_true")
+    q.add_argument("--json", action="store_true", help="print JSON instead of the table")
     q.set_defaults(func=_cmd_scenarios_list)
-    q = scen.add_parser("export", help="write a scenario's first frame (what the planner sees at step 0) as a scene")
+    q = scen.add_parser("export", help="write a scenario's first frame (what the planner sees at step 0) as a scene",
+                        formatter_class=_HelpFormatter)
     q.add_argument("id", help="scenario id (interact scenarios list)")
     q.add_argument("-o", "--out", required=True, help="scene file to write (docs/scene-format.md)")
     q.set_defaults(func=_cmd_scenarios_export)
 
-    p = sub.add_parser("bench-sim", help="closed-loop simulation overhead per step at N vehicles (planner excluded)")
-    p.add_argument("--vehicles", type=int, default=100)
-    p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
+    p = command("bench-sim", "closed-loop simulation overhead per step at N vehicles (planner excluded)")
+    p.add_argument("--vehicles", type=int, default=100, help="vehicles in the simulation")
+    p.add_argument("--steps", type=int, default=200, help="simulation steps timed (0.1 s each)")
+    p.add_argument("--seed", type=int, default=0, help="SUMO's seed")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the summary")
     p.set_defaults(func=_cmd_bench_sim)
 
-    p = sub.add_parser("datagen", help="multi-agent SUMO logs for training the learned predictor")
-    p.add_argument("--out", required=True, help="output directory (train/, validation/, manifest.json)")
+    p = command("datagen", "multi-agent SUMO logs for training the learned predictor")
+    p.add_argument("--out", required=True, help="output folder (train/, validation/, manifest.json)")
     p.add_argument("--scenarios", type=int, default=400, help="number of scenarios (one shard each)")
     p.add_argument("--suites", default=None, help="suites whose scenario types are re-seeded (default: all types)")
     p.add_argument("--start", type=int, default=0, help="first scenario index (a later batch continues)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenario and ego-driver draws")
     p.add_argument("--workers", type=int, default=1, help="worker processes")
     p.set_defaults(func=_cmd_datagen)
 
-    p = sub.add_parser("train", help="train the SMART-style predictor on `interact datagen` shards")
-    p.add_argument("--data", required=True, help="datagen output directory (train/, val/ or validation/)")
+    p = command("train", "train the SMART-style predictor on `interact datagen` shards (needs torch)")
+    p.add_argument("--data", required=True, help="datagen output folder (train/, val/ or validation/)")
     p.add_argument("--out", required=True, help="checkpoint path (writes PATH, PATH.sha256, PATH.json)")
-    p.add_argument("--minutes", type=float, default=None, help="time budget of the training loop")
+    p.add_argument("--minutes", type=float, default=None, help="time budget of the training loop (default: none)")
     p.add_argument("--epochs", type=int, default=None, help="epochs (default 32 unless --steps/--minutes)")
-    p.add_argument("--steps", type=int, default=None, help="optimiser steps (exact reproduction of a card)")
+    p.add_argument("--steps", type=int, default=None, help="optimiser steps (exact reproduction of a model card; "
+                   "default: from --epochs)")
     p.add_argument("--batch-size", type=int, default=None, help="windows per step (default 16)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (default 1; 2 on an idle machine)")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation and batching")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="auto: cuda where available")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads (2 on an idle 2-core machine)")
     p.set_defaults(func=_cmd_train)
 
-    p = sub.add_parser("predict-eval", help="held-out accuracy, collisions and conditioning effect of predictors")
+    p = command("predict-eval", "held-out accuracy, collisions and conditioning effect of predictors")
     p.add_argument("--data", default="out/predict-eval-data",
                    help="datagen folder whose validation/ shards are evaluated (generated when missing)")
-    p.add_argument("--predictors", default="cv", help="predictor names, comma separated")
+    p.add_argument("--predictors", default="cv", help=f"predictor names, comma separated ({', '.join(PREDICTORS)})")
     p.add_argument("--scenarios", type=int, default=150, help="held-out scenarios to generate when --data is missing")
     p.add_argument("--suites", default=None, help="suites of the generated held-out scenarios (default: all types)")
-    p.add_argument("--max-logs", type=int, default=None, help="evaluate only the first N shards")
+    p.add_argument("--max-logs", type=int, default=None, help="evaluate only the first N shards (default: all)")
     p.add_argument("--workers", type=int, default=2, help="worker processes generating the held-out scenarios")
     p.add_argument("--samples", type=int, default=6, help="samples per situation for min-over-samples figures")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="sampling seed")
     p.add_argument("--av2", default=str(_SHARED_AV2), help="folder of Argoverse 2 scenes for the zero-shot ADE "
                    "('' to skip)")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON instead of the report")
     p.set_defaults(func=_cmd_predict_eval)
     return parser
+
+
+def _input_error(exc: Exception) -> bool:
+    """Whether ``exc`` is bad input that the user can fix (one line, exit 2): an invalid scene, a bad recording, a
+    missing or invalid checkpoint. Looked up in ``sys.modules``: only a command that loaded a module can raise its
+    errors, and importing them here would cost every command their imports."""
+    kinds = [getattr(sys.modules.get(module), name, None) for module, name in (
+        ("interact.core.errors", "InvalidSceneError"), ("interact.io", "SceneImportError"),
+        ("interact.prediction.smart.checkpoint", "CheckpointError"))]
+    return any(kind is not None and isinstance(exc, kind) for kind in kinds)
+
+
+def _missing_extra(exc: ModuleNotFoundError) -> str | None:
+    """The install hint for an optional package that is not installed, or None when ``exc`` is about another."""
+    top = (exc.name or "").split(".")[0]
+    if top not in EXTRAS:
+        return None
+    hint = f"pip install -e '.[{EXTRAS[top]}]'"
+    if top == "torch":
+        hint += " (CPU-only build: pip install torch==2.13.0 --index-url https://download.pytorch.org/whl/cpu)"
+    return f"this needs the optional package {top}: {hint}"
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (InvalidSceneError, SceneImportError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    except Exception as exc:
-        # A missing or invalid learned-predictor checkpoint (its message names the file). Looked up in
-        # sys.modules: only a command that loaded the predictor can raise it, and the CLI must not import torch.
-        checkpoint = sys.modules.get("interact.prediction.smart.checkpoint")
-        if checkpoint is None or not isinstance(exc, checkpoint.CheckpointError):
+    except ModuleNotFoundError as exc:
+        hint = _missing_extra(exc)
+        if hint is None:
             raise
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return _usage_error(hint)
+    except Exception as exc:
+        if not _input_error(exc):
+            raise
+        return _usage_error(str(exc))
 
 
 if __name__ == "__main__":

@@ -139,17 +139,24 @@ def _label_path(text: str, size_pt: float) -> Path:
     return Path(path.vertices - (box.min + box.max) / 2, path.codes)
 
 
-def draw_ego(ax, center_xy: np.ndarray, heading: float, vehicle: VehicleParams) -> list[Artist]:
-    """The ego's box (yellow, dark front quarter) at box centre ``center_xy`` (2,) [m], labelled "ego"."""
+def draw_ego(ax, center_xy: np.ndarray, heading: float, vehicle: VehicleParams,
+             label_xy: np.ndarray | None = None, label: bool = True) -> list[Artist]:
+    """The ego's box (yellow, dark front quarter) at box centre ``center_xy`` (2,) [m], labelled "ego" at
+    ``label_xy`` (2,) [m] (default: just below the box; a caller that knows where the agents are picks a free
+    spot), or not at all without ``label`` (the videos' key names the yellow box)."""
     box, nose = box_with_nose(center_xy[None], np.array([heading]), np.array([vehicle.length]),
                               np.array([vehicle.width]))
-    return [
+    out = [
         ax.add_collection(PolyCollection(list(box), facecolors=EGO_FILL, edgecolors="black", linewidths=1.5,
                                          zorder=6)),
         ax.add_collection(PolyCollection(list(nose), facecolors=NOSE_FILL, edgecolors="none", zorder=6.1)),
-        ax.text(center_xy[0], box[0, :, 1].min() - 0.4, "ego", ha="center", va="top", fontsize=8, fontweight="bold",
-                zorder=9),
     ]
+    if label:
+        at = label_xy if label_xy is not None else np.array([center_xy[0], box[0, :, 1].min() - 0.4])
+        out.append(ax.text(*at, "ego", ha="center", va="top" if label_xy is None else "center", fontsize=8,
+                           fontweight="bold", zorder=9,
+                           bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.7, "pad": 0.5}))
+    return out
 
 
 def draw_scale_bar(ax, lo: np.ndarray, hi: np.ndarray) -> list[Artist]:
