@@ -24,7 +24,7 @@ from __future__ import annotations
 import enum
 import warnings
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 
 import numpy as np
@@ -32,7 +32,6 @@ from scipy import ndimage
 
 from interact.core.geometry import (
     interpolate_polyline,
-    points_in_polygon,
     polyline_arclength,
     polyline_heading,
     project_to_polyline,
@@ -40,7 +39,23 @@ from interact.core.geometry import (
 )
 
 MAX_LANES_PER_CELL = 4
-MAX_RASTER_CELLS = 12_000_000  # bounds memory (~170 MB) on very large maps by coarsening
+MAX_RASTER_CELLS = 4_000_000
+"""Cell budget of one map raster: a map (or its ``raster_window``) larger than this at its resolution gets coarser
+cells. It bounds the build to ~1 s and ~0.4 GB on the 2-core reference machine (docs/scene-format.md, "Resource
+bounds"); 4 M cells at 0.2 m are a 400 m x 400 m window, 200 m (about 7 s at highway speed) around the ego."""
+
+MAX_RASTER_SIDE = 20_000
+"""Cells along the raster's longer side: a long thin map within the cell budget would still be sampled along its
+whole length at a fine step (the lane rasteriser's cost follows length / resolution)."""
+
+TASK_RADIUS = 200.0
+"""[m] the raster window of a map larger than the cell budget covers at least this far around the ego (and the
+route, ``task_window``): beyond both horizons of one planning cycle (INTERACT 4 s, PDM-Closed's proposals 4 s)
+at up to 50 m/s."""
+
+_CHUNK = 1_000_000
+"""Elements per batch of the rasterisers' temporaries (area rows x polygon edges, lane samples x lateral offsets):
+bounds their memory to tens of MB whatever a polygon's or a lane's size."""
 
 
 class LaneKind(enum.IntEnum):
@@ -142,6 +157,10 @@ class RoadMap:
     resolution: float = 0.2
     """Raster cell size [m] for lane membership, drivable area and its signed distance."""
     metadata: dict = field(default_factory=dict)
+    raster_window: tuple[float, float, float, float] | None = None
+    """(x_min, y_min, x_max, y_max) [m]: the region the rasters cover, None for the whole map. Queries outside it
+    read as off the drivable area. Set by ``task_window`` for maps larger than the cell budget; not stored in a
+    scene file (a loader derives it again)."""
 
     # ------------------------------------------------------------------ graph
     @cached_property
@@ -286,25 +305,60 @@ class RoadMap:
         return np.where(inside & np.isfinite(v), v, default)
 
 
-def _build_raster(road: RoadMap) -> MapRaster:
+def map_bounds(road: RoadMap) -> tuple[np.ndarray, np.ndarray]:
+    """Lower-left and upper-right corners (2,) [m] of the drivable polygons' bounding box (no allocation beyond the
+    polygons themselves)."""
     polys = road.drivable_polygons
     if not polys:
-        raise ValueError("cannot rasterise a map without lanes or areas")
-    pts = np.concatenate(polys, axis=0)
+        raise ValueError("the map has no lanes or areas")
+    lo = np.min([p.min(axis=0) for p in polys], axis=0)
+    hi = np.max([p.max(axis=0) for p in polys], axis=0)
+    return lo, hi
+
+
+def task_window(road: RoadMap, points: np.ndarray, radius: float = TASK_RADIUS) -> RoadMap:
+    """``road`` with its rasters limited to the bounding box of ``points`` (N, 2) [m] (the ego, its route's
+    centrelines, a recorded ego track) grown by ``radius`` [m], when the whole map exceeds ``MAX_RASTER_CELLS`` at
+    its resolution; otherwise ``road`` itself (a map that fits keeps its whole-map raster). The raster's cost then
+    follows the task, not the map: a window larger than the budget is coarsened like a large map."""
+    if not (np.isfinite(road.resolution) and road.resolution > 0):  # invalid: validation names it
+        return road
+    lo, hi = map_bounds(road)
+    extent = hi - lo + 10.0  # _build_raster's margin
+    cells = extent / road.resolution
+    if cells[0] * cells[1] <= MAX_RASTER_CELLS and cells.max() <= MAX_RASTER_SIDE:
+        return road
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return road
+    w_lo = np.maximum(pts.min(axis=0) - radius, lo)
+    w_hi = np.minimum(pts.max(axis=0) + radius, hi)
+    if (w_hi <= w_lo).any():  # the task lies off the map: any window of it is empty, keep the (coarse) whole map
+        return road
+    return replace(road, raster_window=(float(w_lo[0]), float(w_lo[1]), float(w_hi[0]), float(w_hi[1])))
+
+
+def _build_raster(road: RoadMap) -> MapRaster:
     margin = 5.0
-    lo = pts.min(axis=0) - margin
-    hi = pts.max(axis=0) + margin
+    lo, hi = map_bounds(road)
+    if road.raster_window is not None:
+        w = np.asarray(road.raster_window, dtype=float)
+        lo, hi = np.maximum(lo, w[:2]), np.minimum(hi, w[2:])
+        hi = np.maximum(hi, lo)  # an empty window: a raster of the margin only
+    lo, hi = lo - margin, hi + margin
     res = road.resolution
     extent = hi - lo
-    if extent[0] * extent[1] / res**2 > MAX_RASTER_CELLS:
-        res = float(np.sqrt(extent[0] * extent[1] / MAX_RASTER_CELLS))
+    if extent[0] * extent[1] / res**2 > MAX_RASTER_CELLS or extent.max() / res > MAX_RASTER_SIDE:
+        res = max(float(np.sqrt(extent[0] * extent[1] / MAX_RASTER_CELLS)), float(extent.max()) / MAX_RASTER_SIDE)
         warnings.warn(
             f"map extent {extent[0]:.0f} x {extent[1]:.0f} m exceeds {MAX_RASTER_CELLS} cells at "
             f"{road.resolution} m: rasters use {res:.2f} m cells (crop the map around the ego to keep "
             f"{road.resolution} m)",
             stacklevel=3,
         )
-    shape = (int(np.ceil(extent[1] / res)), int(np.ceil(extent[0] / res)))
+    # At least 2 x 2 cells: the bilinear signed distance reads a cell and its neighbour.
+    shape = (max(2, int(np.ceil(extent[1] / res))), max(2, int(np.ceil(extent[0] / res))))
     grid = Grid(float(lo[0]), float(lo[1]), res, shape)
 
     slots = np.full(shape + (MAX_LANES_PER_CELL,), -1, dtype=np.int16)
@@ -320,15 +374,63 @@ def _build_raster(road: RoadMap) -> MapRaster:
         speed[rows, cols] = np.fmax(speed[rows, cols], lane.speed_limit)
     drivable = slots[..., 0] >= 0
     for poly in road.areas:
-        r0, c0, _ = grid.cell_of(poly.min(axis=0))
-        r1, c1, _ = grid.cell_of(poly.max(axis=0))
-        rr, cc = np.mgrid[r0 : r1 + 1, c0 : c1 + 1]
-        inside = points_in_polygon(grid.centers(rr, cc), poly)
-        drivable[rr[inside], cc[inside]] = True
+        _fill_polygon(drivable, grid, poly)
     inside_dist = ndimage.distance_transform_edt(drivable) * res
     outside_dist = ndimage.distance_transform_edt(~drivable) * res
     sdf = np.where(drivable, -(inside_dist - 0.5 * res), outside_dist - 0.5 * res).astype(np.float32)
     return MapRaster(grid, slots, drivable, sdf, speed)
+
+
+def _fill_polygon(mask: np.ndarray, grid: Grid, poly: np.ndarray) -> None:
+    """Set the cells of ``mask`` (H, W) whose centre lies in ``poly`` (V, 2) (even-odd rule, as
+    ``points_in_polygon``): per raster row the edge crossings at the row's centre line, sorted, bound the runs of
+    inside cells, so the cost is O(rows x edges + cells) instead of O(cells x edges)."""
+    res = grid.resolution
+    r0 = max(0, int(np.floor((poly[:, 1].min() - grid.y0) / res - 0.5)))
+    r1 = min(grid.shape[0] - 1, int(np.ceil((poly[:, 1].max() - grid.y0) / res - 0.5)))
+    x0, y0 = poly[:, 0], poly[:, 1]
+    x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+    band = max(1, _CHUNK // len(poly))
+    for start in range(r0, r1 + 1, band):
+        rows = np.arange(start, min(start + band, r1 + 1))
+        py = (grid.y0 + (rows + 0.5) * res)[:, None]
+        crosses = (y0 > py) != (y1 > py)  # (R, V)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_at = np.where(crosses, x0 + (py - y0) * (x1 - x0) / (y1 - y0), np.inf)
+        x_at.sort(axis=1)
+        # A centre x is inside where an odd number of crossings lies to its right, i.e. in [c1, c2), [c3, c4), ...
+        cols = np.ceil((x_at - grid.x0) / res - 0.5)
+        for i, row in enumerate(rows):
+            c = cols[i][np.isfinite(cols[i])].astype(np.int64)
+            for a, b in zip(c[0::2], c[1::2], strict=False):
+                mask[row, max(a, 0) : min(b, grid.shape[1])] = True
+
+
+def _clipped_spans(lane: Lane, lo: np.ndarray, hi: np.ndarray) -> list[tuple[float, float]]:
+    """Arc-length intervals [m] of the lane's centreline segments inside the box ``lo``..``hi`` (2,) [m]
+    (Liang-Barsky clipping per segment; touching intervals merged)."""
+    c, s = lane.centerline, lane.arclength
+    p0, d = c[:-1], np.diff(c, axis=0)
+    t0, t1 = np.zeros(len(d)), np.ones(len(d))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(2):
+            for bound, sign in ((lo[k], -1.0), (hi[k], 1.0)):
+                q = sign * (bound - p0[:, k])  # inside where sign * d * t <= q
+                den = sign * d[:, k]
+                t = q / den
+                parallel = den == 0
+                t1 = np.where(~parallel & (den > 0), np.minimum(t1, t), t1)
+                t0 = np.where(~parallel & (den < 0), np.maximum(t0, t), t0)
+                t1 = np.where(parallel & (q < 0), -1.0, t1)  # parallel and outside: empty
+    seg_len = np.diff(s)
+    spans: list[tuple[float, float]] = []
+    for i in np.flatnonzero(t0 <= t1):
+        a, b = s[i] + t0[i] * seg_len[i], s[i] + t1[i] * seg_len[i]
+        if spans and a <= spans[-1][1] + 1e-9:
+            spans[-1] = (spans[-1][0], max(spans[-1][1], b))
+        else:
+            spans.append((a, b))
+    return spans
 
 
 def _lane_cells(lane: Lane, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
@@ -337,24 +439,45 @@ def _lane_cells(lane: Lane, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     start = -res if lane.predecessors else 0.0
     stop = lane.length + res if lane.successors else lane.length
     step = 0.5 * res
+    reach = 0.5 * float(np.max(lane.width)) + 2.0 * res
+    lo = np.array([grid.x0, grid.y0]) - reach
+    hi = lo + 2.0 * reach + np.array([grid.shape[1], grid.shape[0]]) * res
+    c = lane.centerline
+    if (c.min(axis=0) >= lo).all() and (c.max(axis=0) <= hi).all():
+        spans = [(start, stop)]
+    else:
+        # A lane that leaves the raster (a windowed or coarsened map) is sampled only where it crosses it, so the
+        # samples follow the raster's size, not the lane's length.
+        spans = [(start if a <= 0.0 else a, stop if b >= lane.length else b) for a, b in _clipped_spans(lane, lo, hi)]
+        if not spans:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
     # interpolate_polyline extends the end segments straight, which covers the one-cell extensions.
-    s = np.arange(start, stop + step, step)
-    s[-1] = min(s[-1], stop)
+    parts = []
+    for a, b in spans:
+        part = np.arange(a, b + step, step)
+        part[-1] = min(part[-1], b)
+        parts.append(part)
+    s = np.concatenate(parts)
     centre, heading = interpolate_polyline(lane.centerline, lane.arclength, s)
     half_w = 0.5 * np.interp(s, lane.arclength, lane.width)
     max_half = float(half_w.max()) + res
     offsets = np.arange(-max_half, max_half + step, step)
     tangent = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
     normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=-1)
-    samples = centre[:, None, :] + offsets[None, :, None] * normal[:, None, :]  # (S, O, 2)
-    rows, cols, ok = grid.cell_of(samples)
-    cell_centre = grid.centers(rows, cols)
-    rel = cell_centre - centre[:, None, :]
-    along = s[:, None] + np.einsum("sod,sd->so", rel, tangent)
-    lateral = np.einsum("sod,sd->so", rel, normal)
-    # Centre is in the lane if it projects inside the lane's span and within the local half-width,
-    # judged from the sample whose tangent it was linearised around (only near-perpendicular ones).
-    near = np.abs(np.einsum("sod,sd->so", rel, tangent)) <= 0.75 * res
-    inside = ok & near & (along >= start) & (along <= stop) & (np.abs(lateral) <= half_w[:, None])
-    flat = np.unique(rows[inside] * grid.shape[1] + cols[inside])
+    flat = []
+    batch = max(1, _CHUNK // len(offsets))
+    for i in range(0, len(s), batch):
+        sl = slice(i, i + batch)
+        samples = centre[sl, None, :] + offsets[None, :, None] * normal[sl, None, :]  # (S, O, 2)
+        rows, cols, ok = grid.cell_of(samples)
+        cell_centre = grid.centers(rows, cols)
+        rel = cell_centre - centre[sl, None, :]
+        along = s[sl, None] + np.einsum("sod,sd->so", rel, tangent[sl])
+        lateral = np.einsum("sod,sd->so", rel, normal[sl])
+        # Centre is in the lane if it projects inside the lane's span and within the local half-width,
+        # judged from the sample whose tangent it was linearised around (only near-perpendicular ones).
+        near = np.abs(np.einsum("sod,sd->so", rel, tangent[sl])) <= 0.75 * res
+        inside = ok & near & (along >= start) & (along <= stop) & (np.abs(lateral) <= half_w[sl, None])
+        flat.append(rows[inside] * grid.shape[1] + cols[inside])
+    flat = np.unique(np.concatenate(flat))
     return flat // grid.shape[1], flat % grid.shape[1]

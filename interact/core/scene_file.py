@@ -14,13 +14,14 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from interact.core.errors import InvalidSceneError
-from interact.core.roadmap import Lane, LaneKind, RoadMap
+from interact.core.roadmap import Lane, LaneKind, RoadMap, task_window
 from interact.core.types import (
     AGENT_TYPE_NAMES,
     SIGNAL_STATES,
@@ -38,6 +39,10 @@ VERSION = 2
 """The version the writer writes (1: the first format; 2: ``signals`` added)."""
 READ_VERSIONS = (1, 2)
 """The versions the reader reads; a version-1 document is a scene without signals."""
+MAX_FILE_BYTES = 64 * 2**20
+"""Largest scene file the reader opens [bytes]: parsing costs ~20x the file size in memory, so this bounds a load
+to about 1 GB (docs/scene-format.md, "Resource bounds"). The largest real scene here (an imported CommonRoad
+intersection) is ~0.5 MB; the 30-agent reference scene 0.2 MB."""
 _TYPE_CODES = {name: t for t, name in AGENT_TYPE_NAMES.items()}
 _LANE_KINDS = {k.name.lower(): k for k in LaneKind}
 
@@ -151,6 +156,10 @@ def _string(value: Any, field: str, nullable: bool = False) -> str | None:
         return None
     if not isinstance(value, str):
         raise InvalidSceneError(field, value, "must be a string or null" if nullable else "must be a string")
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:  # JSON's \ud800 escapes can carry lone surrogates: unprintable, unsavable
+        raise InvalidSceneError(field, value, "is not valid Unicode text (a lone surrogate)") from None
     return value
 
 
@@ -164,28 +173,49 @@ def _strings(value: Any, field: str) -> tuple[str, ...]:
     return tuple(_string(v, f"{field}[{i}]") for i, v in enumerate(_list(value, field)))
 
 
-def _array(value: Any, field: str) -> np.ndarray:
-    """A float64 array from nested lists of numbers (rectangular; shape checked by validation)."""
-    obj = np.array(value, dtype=object)
-    # A ragged list becomes an object array holding lists, so the element check catches it too.
-    if not all(type(v) in (int, float) for v in obj.flat):
-        raise InvalidSceneError(field, value, "must be a rectangular array of numbers")
+def _nested(value: Any, field: str, ndim: int, leaf: Callable[[Any], bool], what: str) -> list:
+    """The leaves of ``value``, nested lists exactly ``ndim`` deep and rectangular, each passing ``leaf``;
+    anything else raises ``InvalidSceneError``. Walked level by level, so no depth of nesting recurses or reaches
+    numpy (which fails on arrays nested over 32 deep)."""
+    level = [value]
+    for _ in range(ndim):
+        if not all(type(v) is list for v in level):
+            raise InvalidSceneError(field, value, f"must be a rectangular {ndim}-d array of {what}")
+        if len({len(v) for v in level}) > 1:
+            raise InvalidSceneError(field, value, f"must be a rectangular {ndim}-d array of {what} (ragged)")
+        level = [x for v in level for x in v]
+    if not all(leaf(v) for v in level):
+        raise InvalidSceneError(field, value, f"must be a rectangular {ndim}-d array of {what}")
+    return level
+
+
+def _array(value: Any, field: str, ndim: int) -> np.ndarray:
+    """A float64 array of ``ndim`` dimensions from nested lists of numbers (shape checked by validation)."""
+    _nested(value, field, ndim, lambda v: type(v) in (int, float), "numbers")
     try:
-        return obj.astype(float)
+        return np.array(value, dtype=float)
     except OverflowError:
         raise InvalidSceneError(field, value, "out of float64 range") from None
 
 
 def _bool_array(value: Any, field: str) -> np.ndarray:
-    obj = np.array(value, dtype=object)
-    if not all(type(v) is bool for v in obj.flat):
-        raise InvalidSceneError(field, value, "must be a rectangular array of true/false")
-    return obj.astype(bool)
+    _nested(value, field, 2, lambda v: type(v) is bool, "true/false")
+    return np.array(value, dtype=bool)
+
+
+def _json_values(value: Any, field: str) -> None:
+    """Metadata must be what a save can write back: JSON without NaN / Infinity, text without lone surrogates
+    (loading what cannot be saved broke every later save)."""
+    try:
+        json.dumps(value, allow_nan=False, ensure_ascii=False).encode("utf-8")
+    except (TypeError, ValueError) as exc:  # UnicodeEncodeError is a ValueError
+        raise InvalidSceneError(field, value, f"must hold only JSON values ({type(exc).__name__}: {exc})") from None
 
 
 def _metadata(value: Any, field: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise InvalidSceneError(field, value, "must be a JSON object")
+    _json_values(value, field)
     return dict(value)
 
 
@@ -200,8 +230,8 @@ def _lane(ldoc: Any, index: int) -> Lane:
         raise InvalidSceneError(f"{f}.kind", kind, f"unknown lane kind (known: {sorted(_LANE_KINDS)})")
     return Lane(
         id=lane_id,
-        centerline=_array(ldoc["centerline"], f"{f}.centerline"),
-        width=_array(ldoc["width"], f"{f}.width"),
+        centerline=_array(ldoc["centerline"], f"{f}.centerline", 2),
+        width=_array(ldoc["width"], f"{f}.width", 1),
         speed_limit=_number(ldoc["speed_limit"], f"{f}.speed_limit"),
         kind=_LANE_KINDS[kind],
         left=_string(ldoc["left"], f"{f}.left", nullable=True),
@@ -222,7 +252,7 @@ def map_from_dict(mdoc: Any) -> RoadMap:
             raise InvalidSceneError(f"map.lanes[{i}].id", lane.id, "duplicate lane id")
         lanes[lane.id] = lane
     polygons = {
-        key: tuple(_array(p, f"map.{key}[{i}]") for i, p in enumerate(_list(mdoc[key], f"map.{key}")))
+        key: tuple(_array(p, f"map.{key}[{i}]", 2) for i, p in enumerate(_list(mdoc[key], f"map.{key}")))
         for key in ("areas", "crosswalks")
     }
     return RoadMap(
@@ -244,7 +274,7 @@ def _agents(adoc: Any) -> Agents:
     steps = _integer(adoc["history_steps"], "agents.history_steps")
     if steps < 1:
         raise InvalidSceneError("agents.history_steps", steps, "must be at least 1 (the current step)")
-    hist = {k: _array(adoc[k], f"agents.{k}") for k in _HISTORY_KEYS}
+    hist = {k: _array(adoc[k], f"agents.{k}", 2) for k in _HISTORY_KEYS}
     hist["valid"] = _bool_array(adoc["valid"], "agents.valid")
     # An empty list carries no second axis; the documented shape of no agents is (0, history_steps).
     hist = {k: v.reshape(0, steps) if v.size == 0 and len(ids) == 0 else v for k, v in hist.items()}
@@ -253,8 +283,8 @@ def _agents(adoc: Any) -> Agents:
     return Agents(
         ids=ids,
         types=np.asarray(codes, dtype=np.int8),
-        length=_array(adoc["length"], "agents.length"),
-        width=_array(adoc["width"], "agents.width"),
+        length=_array(adoc["length"], "agents.length", 1),
+        width=_array(adoc["width"], "agents.width", 1),
         **hist,
     )
 
@@ -267,7 +297,7 @@ def _signals(value: Any) -> tuple[SignalState, ...]:
         state = sdoc["state"]
         if not isinstance(state, str) or state not in SIGNAL_STATES:
             raise InvalidSceneError(f"{f}.state", state, f"unknown signal state (known: {list(SIGNAL_STATES)})")
-        xy = _array(sdoc["stop_xy"], f"{f}.stop_xy")
+        xy = _array(sdoc["stop_xy"], f"{f}.stop_xy", 1)
         if xy.shape != (2,):
             raise InvalidSceneError(f"{f}.stop_xy", sdoc["stop_xy"], "must be [x, y]")
         out.append(SignalState(lane_id=_string(sdoc["lane_id"], f"{f}.lane_id"), state=state,
@@ -282,9 +312,21 @@ def scene_from_dict(doc: Any) -> Scene:
         return _scene_from_dict(doc)
     except InvalidSceneError:
         raise
-    except (TypeError, ValueError, KeyError, OverflowError) as exc:
+    except (TypeError, ValueError, KeyError, OverflowError, AttributeError, IndexError, RecursionError) as exc:
         # Every known problem is named by the checks; this only keeps the one-error-type promise.
         raise InvalidSceneError("document", type(doc).__name__, f"malformed ({type(exc).__name__}: {exc})") from None
+
+
+def focus_map(road: RoadMap, ego: EgoState, route: Route) -> RoadMap:
+    """``road`` with its rasters limited to the task (``roadmap.task_window``: the ego and its route's lanes) when
+    the map is larger than the raster's cell budget, so planning cost follows the task, not the map's extent.
+    Unknown route lanes and non-finite positions are left to validation, which names them."""
+    points = [np.array([[ego.x, ego.y]], dtype=float)]
+    points += [road.lanes[i].centerline for i in route.lane_ids if i in road.lanes]
+    try:
+        return task_window(road, np.concatenate([np.asarray(p, dtype=float).reshape(-1, 2) for p in points]))
+    except (ValueError, TypeError):  # a map without lanes or with malformed geometry: validation names it
+        return road
 
 
 def _scene_from_dict(doc: Any) -> Scene:
@@ -307,14 +349,16 @@ def _scene_from_dict(doc: Any) -> Scene:
     edoc = _object(doc["ego"], "ego", _EGO_KEYS)
     rdoc = _object(doc["route"], "route", _ROUTE_KEYS)
     goal = rdoc["goal_xy"]
+    ego = EgoState(**{k: _number(edoc[k], f"ego.{k}") for k in _EGO_KEYS})
+    route = Route(
+        lane_ids=_strings(rdoc["lane_ids"], "route.lane_ids"),
+        goal_xy=None if goal is None else _array(goal, "route.goal_xy", 1),
+    )
     scene = Scene(
-        map=map_from_dict(doc["map"]),
-        ego=EgoState(**{k: _number(edoc[k], f"ego.{k}") for k in _EGO_KEYS}),
+        map=focus_map(map_from_dict(doc["map"]), ego, route),
+        ego=ego,
         agents=_agents(doc["agents"]),
-        route=Route(
-            lane_ids=_strings(rdoc["lane_ids"], "route.lane_ids"),
-            goal_xy=None if goal is None else _array(goal, "route.goal_xy"),
-        ),
+        route=route,
         vehicle=VehicleParams(**{k: _number(vdoc[k], f"vehicle.{k}") for k in _VEHICLE_KEYS}),
         timestep=_integer(doc["timestep"], "timestep"),
         metadata=_metadata(doc["metadata"], "metadata"),
@@ -356,9 +400,16 @@ def load_scene(path: str | os.PathLike) -> Scene:
     """Read, parse and validate a scene file; any problem raises ``InvalidSceneError``."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InvalidSceneError("file", str(path), "does not exist") from None
+        if not path.exists():
+            raise InvalidSceneError("file", str(path), "does not exist")
+        if not path.is_file():  # a folder, a FIFO or a device would block or never end
+            raise InvalidSceneError("file", str(path), "is not a regular file")
+        with path.open("rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)  # read no more than the cap, even from a file that grows
+        if len(raw) > MAX_FILE_BYTES:
+            raise InvalidSceneError("file", str(path), f"is larger than the scene-file limit of {MAX_FILE_BYTES} "
+                                                       "bytes (docs/scene-format.md, Resource bounds)")
+        text = raw.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise InvalidSceneError("file", str(path), f"cannot be read as UTF-8 text ({exc})") from None
     try:
