@@ -14,13 +14,15 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from interact.core.errors import UserError
 from interact.core.geometry import polyline_arclength
-from interact.core.roadmap import RoadMap
+from interact.core.roadmap import RoadMap, task_window
 from interact.core.types import Agents, Scene
+from interact.core.validation import MAX_ABS_COORDINATE
 
 HISTORY_STEPS = 21
 """History columns of the imported scene (2 s at DT plus the current step) where the recording has them."""
@@ -29,8 +31,48 @@ MIN_POINT_SPACING = 1e-3
 """Centreline points closer than this [m] are merged: the scene format forbids repeated vertices."""
 
 
-class SceneImportError(Exception):
+MAX_FILE_BYTES = 64 * 2**20
+"""Largest recording file an importer opens [bytes] (a CommonRoad XML, an AV2 parquet or map JSON): the readers
+hold several times a file's size in memory, so this bounds an import to about 1 GB (docs/scene-format.md,
+"Resource bounds"). The real files here are 0.2-0.3 MB; CommonRoad's largest maps are a few MB."""
+
+
+class SceneImportError(UserError):
     """Base of the importers' errors; each importer raises its own subclass naming the file and problem."""
+
+
+def check_file(path, error: type[SceneImportError]) -> None:
+    """Raise ``error(path, problem)`` unless ``path`` is a regular file of at most ``MAX_FILE_BYTES``."""
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise error(path, "no such file" if not path.exists() else "is not a regular file")
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise error(path, f"is {size} bytes, larger than the importers' limit of {MAX_FILE_BYTES} bytes "
+                          "(docs/scene-format.md, Resource bounds)")
+
+
+def check_points(xy: np.ndarray, what: str) -> str | None:
+    """The problem of a point array (..., 2) [m] (non-finite, or beyond ``MAX_ABS_COORDINATE``), else None."""
+    xy = np.asarray(xy, dtype=float)
+    if not np.isfinite(xy).all():
+        return f"{what} has a non-finite coordinate"
+    if xy.size and np.abs(xy).max() > MAX_ABS_COORDINATE:
+        return f"{what} has a coordinate beyond {MAX_ABS_COORDINATE:g} m ({np.abs(xy).max():g})"
+    return None
+
+
+def focus(scene: Scene, *tracks: np.ndarray) -> Scene:
+    """``scene`` with its map's rasters limited to the task (``roadmap.task_window``): the ego, its route's lanes
+    and the recorded ``tracks`` (N, 2) [m] a log replay drives through, when the map exceeds the raster budget."""
+    road = scene.map
+    points = [np.array([[scene.ego.x, scene.ego.y]])] + [road.lanes[i].centerline for i in scene.route.lane_ids
+                                                        if i in road.lanes]
+    points += [np.asarray(t, dtype=float).reshape(-1, 2) for t in tracks]
+    focused = task_window(road, np.concatenate(points))
+    return scene if focused is road else replace(scene, map=focused)
 
 
 @dataclass(frozen=True)

@@ -20,11 +20,15 @@ from interact.core.geometry import wrap_angle
 from interact.core.roadmap import Lane, LaneKind, RoadMap
 from interact.core.timing import DT
 from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
+from interact.core.validation import MAX_SPEED
 from interact.io import (
     EgoTrack,
     GoalRegion,
     ImportedScene,
     SceneImportError,
+    check_file,
+    check_points,
+    focus,
     history_window,
     lane_geometry,
     route_to_goal,
@@ -55,6 +59,15 @@ _COLUMNS = ("track_id", "object_type", "timestep", "position_x", "position_y", "
 _EGO_LANE_TYPES = {"VEHICLE", "BUS"}
 """Lane types the AV's route may use (bike lanes are in the map for the cyclists)."""
 
+MAX_STEPS = 1000
+"""Recording steps (100 s at 10 Hz) a scenario may span: AV2 scenarios have 110; the per-track grids are
+tracks x steps, so a huge timestep must not size them."""
+MAX_GRID_CELLS = 4_000_000
+"""Tracks x steps of the recorded grids (six float64 grids: ~200 MB): an AV2 scenario has ~60 x 110."""
+MAX_TRACK_SPEED = 2.0 * MAX_SPEED
+"""[m/s] |velocity| of a recorded track state: a glitch of a tracker may exceed a vehicle's speed, but not
+this (``validation.MAX_SPEED`` bounds what the scene keeps)."""
+
 
 class AV2ImportError(SceneImportError):
     """An Argoverse 2 scenario cannot be imported; the message names the file and the problem."""
@@ -77,7 +90,20 @@ def import_av2(
     a scenario without the AV track or the AV unobserved at ``current_step``, and an AV route no lane chain joins.
     """
     scenario_dir = Path(scenario_dir)
+    try:
+        return _import_av2(scenario_dir, current_step, vehicle, speed_limit)
+    except SceneImportError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
+        # Every known problem is named by the checks; this keeps the one-error-type promise for the rest.
+        raise AV2ImportError(scenario_dir, f"malformed scenario ({type(exc).__name__}: {exc})") from None
+
+
+def _import_av2(scenario_dir: Path, current_step: int, vehicle: VehicleParams | None,
+                speed_limit: float) -> ImportedScene:
     vehicle = vehicle if vehicle is not None else VehicleParams()
+    if isinstance(current_step, bool) or not isinstance(current_step, int):
+        raise AV2ImportError(scenario_dir, f"current_step must be an integer, got {current_step!r}")
     parquet_path = _one(scenario_dir, "scenario_*.parquet")
     map_path = _one(scenario_dir, "log_map_archive_*.json")
     columns = _read_parquet(parquet_path)
@@ -93,6 +119,13 @@ def import_av2(
     row_of = {tid: i for i, tid in enumerate(track_ids)}
     rows = np.array([row_of[t] for t in columns["track_id"]])
     a = len(track_ids)
+    if a * num_steps > MAX_GRID_CELLS:
+        raise AV2ImportError(parquet_path, f"{a} tracks x {num_steps} steps exceed the importer's limit of "
+                                           f"{MAX_GRID_CELLS} track states")
+    if len(np.unique(rows * num_steps + steps)) != len(rows):  # a second state would overwrite the first
+        dup = np.flatnonzero(np.bincount(rows * num_steps + steps) > 1)[0]
+        raise AV2ImportError(parquet_path, f"track {track_ids[dup // num_steps]!r} has two states at timestep "
+                                           f"{dup % num_steps}")
     grids = {}
     for name in ("position_x", "position_y", "heading", "velocity_x", "velocity_y"):
         grid = np.zeros((a, num_steps))
@@ -130,6 +163,8 @@ def import_av2(
     }
     scene = Scene(map=road, ego=ego, agents=history_window(recorded, t), route=route, vehicle=vehicle,
                   timestep=t, metadata=meta)
+    # The replay drives the AV's recorded track: the raster window covers it too.
+    scene = focus(scene, np.stack([ego_track.x, ego_track.y], -1)[ego_track.valid])
     try:
         scene.validate()
     except InvalidSceneError as exc:
@@ -156,11 +191,17 @@ def _one(folder: Path, pattern: str) -> Path:
     return found[0]
 
 
+_FLOAT_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+_STRING_COLUMNS = ("track_id", "object_type", "scenario_id", "city", "focal_track_id")
+
+
 def _read_parquet(path: Path) -> dict[str, list]:
     try:
+        import pyarrow as pa
         import pyarrow.parquet as pq
     except ModuleNotFoundError as exc:
         raise AV2ImportError(path, "needs pyarrow: pip install 'interact[av2]'") from exc
+    check_file(path, AV2ImportError)
     try:
         table = pq.read_table(path)
     except Exception as exc:  # noqa: BLE001 - pyarrow raises ArrowInvalid, OSError, ... for bad files
@@ -170,30 +211,116 @@ def _read_parquet(path: Path) -> dict[str, list]:
         raise AV2ImportError(path, f"missing columns {missing} (not an AV2 scenario)")
     if table.num_rows == 0:
         raise AV2ImportError(path, "has no track states")
+    # Column types first: a string or float timestep used to be parsed silently (truncated, or "1.0" as a
+    # number), and a negative one indexed the grids from their end.
+    schema = table.schema
+    if not pa.types.is_integer(schema.field("timestep").type):
+        raise AV2ImportError(path, f"column timestep has type {schema.field('timestep').type}, not an integer")
+    for c in _FLOAT_COLUMNS:
+        kind = schema.field(c).type
+        if not (pa.types.is_floating(kind) or pa.types.is_integer(kind)):
+            raise AV2ImportError(path, f"column {c} has type {kind}, not a number")
+    for c in _STRING_COLUMNS:
+        kind = schema.field(c).type
+        if not (pa.types.is_string(kind) or pa.types.is_large_string(kind)):
+            raise AV2ImportError(path, f"column {c} has type {kind}, not a string")
     columns = table.select(list(_COLUMNS)).to_pydict()
-    numeric = ("timestep", "position_x", "position_y", "heading", "velocity_x", "velocity_y")
-    if any(v is None or not np.isfinite(v) for c in numeric for v in columns[c]):
-        raise AV2ImportError(path, "has missing or non-finite track states")
+    for c in ("timestep", *_FLOAT_COLUMNS, *_STRING_COLUMNS):
+        if any(v is None for v in columns[c]):
+            raise AV2ImportError(path, f"column {c} has missing values")
+    steps = np.asarray(columns["timestep"], dtype=np.int64)
+    if steps.min() < 0 or steps.max() >= MAX_STEPS:
+        bad = int(steps.min()) if steps.min() < 0 else int(steps.max())
+        raise AV2ImportError(path, f"timestep {bad} outside 0..{MAX_STEPS - 1} (the importer's recording limit)")
+    values = {c: np.asarray(columns[c], dtype=float) for c in _FLOAT_COLUMNS}
+    for c, v in values.items():
+        if not np.isfinite(v).all():
+            raise AV2ImportError(path, f"column {c} has non-finite values")
+    problem = check_points(np.stack([values["position_x"], values["position_y"]], -1), "a track position")
+    if problem:
+        raise AV2ImportError(path, problem)
+    speed = np.hypot(values["velocity_x"], values["velocity_y"])
+    if speed.max() > MAX_TRACK_SPEED:
+        raise AV2ImportError(path, f"a track state moves at {speed.max():g} m/s (limit {MAX_TRACK_SPEED:g})")
+    for text in ("track_id", "object_type"):
+        for v in columns[text]:
+            try:
+                v.encode("utf-8")
+            except UnicodeEncodeError:
+                raise AV2ImportError(path, f"column {text} has a value that is not valid Unicode text") from None
     return columns
 
 
-def _xy(points: list[dict]) -> np.ndarray:
-    return np.array([[p["x"], p["y"]] for p in points], float)
+def _xy(points: object, where: str, path: Path, min_points: int = 1) -> np.ndarray:
+    """Points (P, 2) [m] of a list of ``{"x": .., "y": .., ...}`` objects; anything else raises ``AV2ImportError``
+    naming ``where`` (a string coordinate was silently converted, and cost minutes)."""
+    if not isinstance(points, list) or len(points) < min_points:
+        raise AV2ImportError(path, f"{where} must be a list of at least {min_points} points")
+    out = np.empty((len(points), 2))
+    for i, p in enumerate(points):
+        if not isinstance(p, dict) or any(isinstance(p.get(k), bool) or not isinstance(p.get(k), (int, float))
+                                          for k in ("x", "y")):
+            raise AV2ImportError(path, f"{where}[{i}] must be an object with numbers x and y, got {str(p)[:80]}")
+        try:
+            out[i] = float(p["x"]), float(p["y"])
+        except OverflowError:
+            raise AV2ImportError(path, f"{where}[{i}] is out of float64 range") from None
+    problem = check_points(out, where)
+    if problem:
+        raise AV2ImportError(path, problem)
+    return out
+
+
+def _objects(doc: dict, key: str, path: Path, required: bool) -> dict:
+    """``doc[key]``: a JSON object of JSON objects (AV2 keys its map elements by id)."""
+    if key not in doc:
+        if required:
+            raise AV2ImportError(path, f"map JSON has no {key!r}")
+        return {}
+    value = doc[key]
+    if not isinstance(value, dict) or not all(isinstance(v, dict) for v in value.values()):
+        raise AV2ImportError(path, f"{key} must be an object of objects keyed by id")
+    return value
+
+
+def _lane_ref(value: object, where: str, path: Path) -> str | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, str)):
+        raise AV2ImportError(path, f"{where} must be a lane id (integer or string) or null, got {str(value)[:80]}")
+    return str(value)
+
+
+def _lane_refs(seg: dict, key: str, where: str, path: Path) -> list[str]:
+    value = seg.get(key, [])
+    if not isinstance(value, list):
+        raise AV2ImportError(path, f"{where}.{key} must be a list of lane ids")
+    return [_lane_ref(v, f"{where}.{key}[{i}]", path) for i, v in enumerate(value)]
 
 
 def _road_map(path: Path, speed_limit: float) -> tuple[RoadMap, dict[str, str]]:
     """Lane segments → lanes, drivable areas → ``areas``, pedestrian crossings → crosswalks; also the lane types."""
+    check_file(path, AV2ImportError)
     try:
-        doc = json.loads(path.read_text())
-        segments = doc["lane_segments"]
-        drivable = doc.get("drivable_areas", {})
-        crossings = doc.get("pedestrian_crossings", {})
-        centre_width = {
-            str(k): lane_geometry(_xy(s["left_lane_boundary"]), _xy(s["right_lane_boundary"]))
-            for k, s in segments.items()
-        }
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        doc = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, ValueError) as exc:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
         raise AV2ImportError(path, f"malformed map JSON ({type(exc).__name__}: {exc})") from exc
+    except RecursionError:
+        raise AV2ImportError(path, "malformed map JSON (nested too deeply)") from None
+    if not isinstance(doc, dict):
+        raise AV2ImportError(path, f"map JSON must be an object, got {type(doc).__name__}")
+    segments = _objects(doc, "lane_segments", path, required=True)
+    drivable = _objects(doc, "drivable_areas", path, required=False)
+    crossings = _objects(doc, "pedestrian_crossings", path, required=False)
+    centre_width = {}
+    for k, seg in segments.items():
+        where = f"lane_segments[{k!r}]"
+        left = _xy(seg.get("left_lane_boundary"), f"{where}.left_lane_boundary", path)
+        right = _xy(seg.get("right_lane_boundary"), f"{where}.right_lane_boundary", path)
+        centre, width = lane_geometry(left, right)
+        if len(centre) < 2:
+            raise AV2ImportError(path, f"{where} has zero length")
+        centre_width[str(k)] = centre, width
     known = set(centre_width)
 
     def ref(lane_id) -> str | None:
@@ -205,7 +332,9 @@ def _road_map(path: Path, speed_limit: float) -> tuple[RoadMap, dict[str, str]]:
         centre, width = centre_width[key]
         # AV2 neighbour ids name the adjacent segment whatever its direction: same-direction ones are lane
         # change targets, an opposite-direction one on the left is the oncoming lane.
-        left, right = ref(seg.get("left_neighbor_id")), ref(seg.get("right_neighbor_id"))
+        where = f"lane_segments[{key!r}]"
+        left = ref(_lane_ref(seg.get("left_neighbor_id"), f"{where}.left_neighbor_id", path))
+        right = ref(_lane_ref(seg.get("right_neighbor_id"), f"{where}.right_neighbor_id", path))
         left_same = left is not None and same_direction(centre, centre_width[left][0])
         right_same = right is not None and same_direction(centre, centre_width[right][0])
         lanes[key] = Lane(
@@ -213,12 +342,20 @@ def _road_map(path: Path, speed_limit: float) -> tuple[RoadMap, dict[str, str]]:
             kind=LaneKind.CONNECTOR if seg.get("is_intersection") else LaneKind.DRIVING,
             left=left if left_same else None, right=right if right_same else None,
             opposite=left if left is not None and not left_same else None,
-            successors=tuple(r for r in map(ref, seg.get("successors", [])) if r is not None),
-            predecessors=tuple(r for r in map(ref, seg.get("predecessors", [])) if r is not None),
+            successors=tuple(r for r in map(ref, _lane_refs(seg, "successors", where, path)) if r is not None),
+            predecessors=tuple(r for r in map(ref, _lane_refs(seg, "predecessors", where, path)) if r is not None),
         )
-    areas = tuple(_xy(a["area_boundary"]) for a in drivable.values())
-    crosswalks = tuple(np.concatenate([_xy(c["edge1"]), _xy(c["edge2"])[::-1]]) for c in crossings.values())
-    lane_types = {str(k): str(s.get("lane_type", "VEHICLE")) for k, s in segments.items()}
+    areas = tuple(_xy(a.get("area_boundary"), f"drivable_areas[{k!r}].area_boundary", path, 3)
+                  for k, a in drivable.items())
+    crosswalks = tuple(np.concatenate([_xy(c.get("edge1"), f"pedestrian_crossings[{k!r}].edge1", path, 2),
+                                       _xy(c.get("edge2"), f"pedestrian_crossings[{k!r}].edge2", path, 2)[::-1]])
+                       for k, c in crossings.items())
+    lane_types = {}
+    for k, seg in segments.items():
+        kind = seg.get("lane_type", "VEHICLE")
+        if not isinstance(kind, str):
+            raise AV2ImportError(path, f"lane_segments[{k!r}].lane_type must be a string, got {str(kind)[:80]}")
+        lane_types[str(k)] = kind
     return RoadMap(lanes=lanes, areas=areas, crosswalks=crosswalks, metadata={"source": "av2"}), lane_types
 
 

@@ -19,7 +19,17 @@ from interact.core.errors import InvalidSceneError
 from interact.core.geometry import wrap_angle
 from interact.core.roadmap import Lane, LaneKind, RoadMap
 from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
-from interact.io import GoalRegion, ImportedScene, SceneImportError, history_window, lane_geometry, route_to_goal
+from interact.io import (
+    GoalRegion,
+    ImportedScene,
+    SceneImportError,
+    check_file,
+    check_points,
+    focus,
+    history_window,
+    lane_geometry,
+    route_to_goal,
+)
 
 SUPPORTED_VERSIONS = ("2018b", "2020a")
 """``commonRoadVersion`` values this importer is tested on (the files in ../shared/data/commonroad)."""
@@ -28,6 +38,12 @@ URBAN_SPEED_LIMIT = 13.89
 """[m/s] (50 km/h) for lanelets without a speed sign, upstream of none, in scenes not tagged as a highway."""
 HIGHWAY_SPEED_LIMIT = 29.06
 """[m/s] (65 mph) for unsigned lanelets in scenes tagged ``highway`` or ``interstate``."""
+
+MAX_STEPS = 10_000
+"""Recording steps (1000 s at 10 Hz) an obstacle's states may reach: the recorded grids are obstacles x steps, so
+a huge ``time`` must not size them (CommonRoad benchmarks last a few hundred steps)."""
+MAX_GRID_CELLS = 4_000_000
+"""Obstacles x steps of the recorded grids (six float64 grids: ~200 MB)."""
 
 TIME_ONLY_ROUTE_MARGIN = 50.0
 """[m] a time-only goal's route covers beyond the distance the ego drives at its initial speed until the goal time."""
@@ -60,7 +76,19 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
     an unsupported ``commonRoadVersion``, no planning problem, or a goal that no lane reaches.
     """
     path = Path(path)
+    try:
+        return _import_commonroad(path, ego_time_step, vehicle)
+    except SceneImportError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError, OverflowError, RecursionError) as exc:
+        # Every known problem is named by the checks; this keeps the one-error-type promise for the rest.
+        raise CommonRoadImportError(path, f"malformed scenario ({type(exc).__name__}: {exc})") from None
+
+
+def _import_commonroad(path: Path, ego_time_step: int, vehicle: VehicleParams | None) -> ImportedScene:
     vehicle = vehicle if vehicle is not None else VehicleParams()
+    if isinstance(ego_time_step, bool) or not isinstance(ego_time_step, int):
+        raise CommonRoadImportError(path, f"ego_time_step must be an integer, got {ego_time_step!r}")
     version = _check_file(path)
     try:
         # The XML reader itself rather than ``CommonRoadFileReader``, which only delegates XML files to it: that
@@ -82,7 +110,7 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
         reader_log.setLevel(level)
     if problems is None or not problems.planning_problem_dict:
         raise CommonRoadImportError(path, "has no planning problem (the ego's initial state and goal)")
-    if abs(float(scenario.dt) - 0.1) > 1e-9:
+    if not abs(float(scenario.dt) - 0.1) <= 1e-9:  # written so that NaN fails too
         raise CommonRoadImportError(path, f"time step {scenario.dt} s is not the planner's 0.1 s")
     problem_id, problem = min(problems.planning_problem_dict.items())
 
@@ -95,6 +123,9 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
         )
     heading = float(wrap_angle(float(init.orientation)))
     centre = np.asarray(init.position, float)
+    bad = check_points(centre, "the planning problem's initial position")
+    if bad:
+        raise CommonRoadImportError(path, bad)
     d = vehicle.rear_axle_to_center
     ego = EgoState(
         x=float(centre[0] - d * np.cos(heading)), y=float(centre[1] - d * np.sin(heading)), heading=heading,
@@ -110,6 +141,7 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
         map=road, ego=ego, agents=history_window(recorded, ego_time_step), route=route, vehicle=vehicle,
         timestep=ego_time_step, metadata=meta,
     )
+    scene = focus(scene)
     try:
         scene.validate()
     except InvalidSceneError as exc:
@@ -119,12 +151,20 @@ def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: Vehicle
 
 def _check_file(path: Path) -> str:
     """Parse the root element: reports malformed XML and unsupported versions before the reader sees the file."""
-    if not path.is_file():
-        raise CommonRoadImportError(path, "no such file")
+    check_file(path, CommonRoadImportError)
     try:
         root = ET.parse(path).getroot()
     except ET.ParseError as exc:
         raise CommonRoadImportError(path, f"malformed XML ({exc})") from exc
+    # commonroad-io keys lanelets and obstacles by id: a second element with an id silently replaced the first.
+    for tags in (("lanelet",), ("dynamicObstacle", "staticObstacle", "obstacle")):
+        seen: set[str] = set()
+        for tag in tags:
+            for element in root.iter(tag):
+                ident = element.get("id")
+                if ident is not None and ident in seen:
+                    raise CommonRoadImportError(path, f"duplicate {tag} id {ident}")
+                seen.add(ident)
     if root.tag != "commonRoad":
         raise CommonRoadImportError(path, f"root element is <{root.tag}>, not <commonRoad>")
     version = root.get("commonRoadVersion")
@@ -143,6 +183,8 @@ def _road_map(scenario, path: Path) -> RoadMap:
     """Lanelets → lanes (crosswalk lanelets → crosswalk polygons); neighbours keep only same-direction ones."""
     network = scenario.lanelet_network
     lanelets = [ll for ll in network.lanelets if not _is_crosswalk(ll)]
+    if not lanelets:
+        raise CommonRoadImportError(path, "has no lanelets (a map is needed to plan)")
     known = {ll.lanelet_id for ll in lanelets}
     limits = _speed_limits(scenario, lanelets)
 
@@ -151,6 +193,10 @@ def _road_map(scenario, path: Path) -> RoadMap:
 
     lanes: dict[str, Lane] = {}
     for ll in lanelets:
+        for side, vertices in (("left", ll.left_vertices), ("right", ll.right_vertices)):
+            problem = check_points(vertices, f"lanelet {ll.lanelet_id}'s {side} bound")
+            if problem:
+                raise CommonRoadImportError(path, problem)
         centre, width = lane_geometry(ll.left_vertices, ll.right_vertices)
         if len(centre) < 2:
             raise CommonRoadImportError(path, f"lanelet {ll.lanelet_id} has zero length")
@@ -217,8 +263,14 @@ def _recorded_agents(scenario, current_step: int) -> Agents:
     """All obstacles over the recording, column j = step j; static ones hold their pose at every step."""
     dynamic = list(scenario.dynamic_obstacles)
     static = list(scenario.static_obstacles)
-    last = max([current_step] + [s.time_step for o in dynamic for s in _states(o)])
+    steps = [int(s.time_step) for o in dynamic for s in _states(o)]
+    if min(steps, default=0) < 0 or max(steps, default=0) >= MAX_STEPS:
+        bad = min(steps) if min(steps) < 0 else max(steps)
+        raise ValueError(f"an obstacle state at time step {bad}, outside 0..{MAX_STEPS - 1}")
+    last = max([current_step, *steps])
     a, t = len(dynamic) + len(static), last + 1
+    if a * t > MAX_GRID_CELLS:
+        raise ValueError(f"{a} obstacles x {t} steps exceed the importer's limit of {MAX_GRID_CELLS} states")
     x, y, heading, vx, vy = (np.zeros((a, t)) for _ in range(5))
     valid = np.zeros((a, t), bool)
     ids, types, length, width = [], [], np.zeros(a), np.zeros(a)
@@ -232,7 +284,10 @@ def _recorded_agents(scenario, current_step: int) -> Agents:
         for k, s in states:
             h = float(wrap_angle(float(s.orientation)))
             v = 0.0 if is_static else float(getattr(s, "velocity", 0.0) or 0.0)
-            x[i, k], y[i, k] = np.asarray(s.position, float)
+            position = np.asarray(s.position, float)
+            if check_points(position, "an obstacle position"):
+                raise ValueError(f"obstacle {obstacle.obstacle_id}: {check_points(position, 'position')}")
+            x[i, k], y[i, k] = position
             heading[i, k], vx[i, k], vy[i, k] = h, v * np.cos(h), v * np.sin(h)
             valid[i, k] = True
     return Agents(tuple(ids), np.asarray(types, np.int8), length, width, x, y, heading, vx, vy, valid)
@@ -241,6 +296,13 @@ def _recorded_agents(scenario, current_step: int) -> Agents:
 def _states(obstacle) -> list:
     trajectory = getattr(obstacle.prediction, "trajectory", None)
     return [obstacle.initial_state] + (list(trajectory.state_list) if trajectory is not None else [])
+
+
+def _point(value) -> np.ndarray:
+    """(2,) [m] of a position: an array, or commonroad-io's ``Point`` (a shape's centre in newer releases)."""
+    if hasattr(value, "x") and hasattr(value, "y"):
+        return np.array([float(value.x), float(value.y)])
+    return np.asarray(value, float)
 
 
 def _interval(states, name: str) -> tuple[float, float] | None:
@@ -265,7 +327,7 @@ def _route(road: RoadMap, problem, scenario, centre: np.ndarray, heading: float,
     if has_position and not goal_lanes:
         for state in goal.state_list:
             # A goal shape is one shape or a ShapeGroup of several; each one's centre picks its lanelets.
-            centres = [np.asarray(s.center, float) for s in getattr(state.position, "shapes", [state.position])]
+            centres = [_point(getattr(s, "center", s)) for s in getattr(state.position, "shapes", [state.position])]
             for ids in scenario.lanelet_network.find_lanelet_by_position(centres):
                 goal_lanes.extend(str(i) for i in ids)
     times = _interval(goal.state_list, "time_step")
