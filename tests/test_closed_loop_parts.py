@@ -52,6 +52,25 @@ def test_rear_gap_check_blocks_a_cut_in_and_ignores_own_lane_followers():
         assert rear_gap_ok(keep, np.array([0]), prediction, s, vehicle)[0] == ok_keep, (x, y, speed)
 
 
+def test_rear_gap_check_measures_across_the_lane_not_the_angled_ego():
+    """An ego angled 5 deg to its lane while it straightens after a merge: its own-lane follower 85 m behind at
+    21 m/s is 7 m to the side in the ego's own frame. Measured across the lane it is the ego's follower, and
+    driving on along the lane is no lane change."""
+    scene = make_scene(RoadSpec(num_lanes=2, length=300.0), 0, 100.0, 10.0)
+    vehicle = scene.vehicle
+    h = 21
+    agents = Agents(("a",), np.zeros(1, np.int8), np.array([4.8]), np.array([2.0]),
+                    np.full((1, h), -85.0), np.full((1, h), 0.0), np.zeros((1, h)), np.full((1, h), 21.0),
+                    np.zeros((1, h)), np.ones((1, h), bool))
+    psi = np.deg2rad(5.0)
+    along = _states(0.0, speed=6.5)  # straight on along the lane (+x), from an ego whose heading is psi
+    along[0, StateIndex.HEADING] = psi
+    s = replace(scene, ego=replace(scene.ego, x=0.0, y=0.0, heading=psi, speed=6.5), agents=agents)
+    prediction = ConstantVelocityPredictor().predict(s, along[None], 40)
+    assert not rear_gap_ok(along[None], np.array([0]), prediction, s, vehicle)[0]  # the ego's frame: blocked
+    assert rear_gap_ok(along[None], np.array([0]), prediction, s, vehicle, lane_heading=0.0)[0]
+
+
 def test_braking_forecast_extrapolates_only_braking_leaders_and_only_for_a_while():
     spec = RoadSpec(num_lanes=2, length=300.0)
     scene = make_scene(spec, 0, 50.0, 10.0, vehicles=[Vehicle(0, 80.0, 10.0), Vehicle(1, 80.0, 10.0)])

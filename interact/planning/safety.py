@@ -13,7 +13,9 @@ For candidate c, step t (every ``stride``-th) and predicted agent a, in the fram
 
 Only agents that were not already behind the ego in its own lane at t = 0 count (a follower in the ego's lane
 is that follower's business), and only at steps where the ego has moved sideways by more than ``min_shift``
-from its start (it is entering another lane). The step is unsafe if the agent is behind (x < 0) and
+from its start (it is entering another lane). Both are measured across the direction of the ego's lane at the
+ego (``lane_heading``), not across the ego's heading: an ego angled 5 deg while it merges would otherwise see its
+own-lane follower 85 m behind 7 m to the side, and its straight-on travel as a lane change. The step is unsafe if the agent is behind (x < 0) and
 
     g < g_min + T_h u_a          (too short a gap at the follower's speed), or
     v_c > 0  and  v_c^2 / (2 max(g - s_0, eps)) > b_safe      (the follower would have to brake harder).
@@ -56,10 +58,12 @@ class RearGapConfig:
 
 def rear_gap_ok(
     states: np.ndarray, rows: np.ndarray, prediction: Prediction, scene: Scene, vehicle: VehicleParams,
-    config: RearGapConfig = RearGapConfig(),
+    config: RearGapConfig = RearGapConfig(), lane_heading: float | None = None,
 ) -> np.ndarray:
     """(C,) bool: candidate c (rear-axle states (C, T+1, 7)) judged against prediction anchor ``rows[c]`` keeps
-    a safe gap to every agent closing from behind (module docstring)."""
+    a safe gap to every agent closing from behind (module docstring). ``lane_heading`` [rad]: the direction of
+    the ego's lane at the ego, across which own-lane followers and the sideways shift are measured (default the
+    ego's heading)."""
     agents = scene.agents
     num_c, num_t = states.shape[0], states.shape[1]
     moving = (agents.types != AgentType.STATIC) & (agents.types != AgentType.PEDESTRIAN)
@@ -83,9 +87,10 @@ def rear_gap_ok(
     corridor = np.abs(lat) < 0.5 * (vehicle.width + agents.width[idx][None, :, None]) + config.lateral_margin
     u = (vel * e).sum(-1)
     closing = u - ego[:, None, :, StateIndex.SPEED]
-    # The ego's own-lane followers at t = 0, in the frame of the start pose.
+    # The ego's own-lane followers at t = 0, across the lane's direction.
     start = states[0, 0]
-    e0 = np.array([np.cos(start[StateIndex.HEADING]), np.sin(start[StateIndex.HEADING])])
+    psi0 = start[StateIndex.HEADING] if lane_heading is None else lane_heading
+    e0 = np.array([np.cos(psi0), np.sin(psi0)])
     n0 = np.array([-e0[1], e0[0]])
     rel0 = np.stack([agents.x[idx, -1], agents.y[idx, -1]], axis=-1) - center_xy(start, vehicle)
     own_follower = (rel0 @ e0 < 0) & (np.abs(rel0 @ n0) < config.own_lane_half_width)
