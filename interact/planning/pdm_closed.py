@@ -450,6 +450,27 @@ def _straight_braking(scene: Scene, vehicle: VehicleParams, steps: int, decel: f
     return trajectory_from_states(states, controls)
 
 
+OFF_ROUTE_DISTANCE = 10.0
+"""[m] an ego rear axle farther than this from its current lane's polygon (``current_lane``: the nearest on-route
+lane) is off every route lane: the lane's centreline is no path from the ego (it gave PDM-Closed 81 identical
+poses 45 m away), so the planners brake straight instead (``braking_fallbacks``, ``PDMClosedPlanner``)."""
+
+
+def check_trajectory(trajectory: Trajectory) -> None:
+    """Raise ``FloatingPointError`` unless every pose, speed, acceleration and control of ``trajectory`` is finite
+    (the planners' last check before returning a plan; a non-finite plan becomes their fallback)."""
+    parts = {"poses": trajectory.poses, "speed": trajectory.speed, "acceleration": trajectory.acceleration,
+             "controls": trajectory.controls}
+    for name, value in parts.items():
+        if value is not None and not np.isfinite(np.asarray(value, dtype=float)).all():
+            raise FloatingPointError(f"the plan's {name} are not finite")
+
+
+def off_route_distance(scene: Scene, lane_id: str) -> float:
+    """Distance [m] of the ego's rear axle to lane ``lane_id``'s polygon (0 inside)."""
+    return float(scene.map.nearest_lane(np.array([scene.ego.x, scene.ego.y]), candidates=[lane_id])[1])
+
+
 def braking_fallback(
     scene: Scene, vehicle: VehicleParams | None = None, steps: int = 80, decel: float = 3.0,
     lqr: LQRConfig | None = None,
@@ -478,6 +499,8 @@ def braking_fallbacks(
     speeds = [_braking_speeds(scene.ego.speed, decel, steps) for decel in decels]
     try:
         lane_id = current_lane(scene) if lane_id is None else lane_id
+        if off_route_distance(scene, lane_id) > OFF_ROUTE_DISTANCE:
+            raise ValueError("the ego is off every route lane: no lane to stop along")
         lane = scene.map.lanes[lane_id]
         ego_xy = np.array([[scene.ego.x, scene.ego.y]])
         s_lane = max(float(project_to_polyline(ego_xy, lane.centerline, lane.arclength)[0][0]), 0.0)
@@ -497,6 +520,7 @@ def braking_fallbacks(
             raise FloatingPointError("non-finite braking rollout")
         return [trajectory_from_states(x, u) for x, u in zip(states, controls, strict=True)]
     except Exception:  # noqa: BLE001 - the fallback itself must not fail
+        # Finite for every valid scene: validation bounds the speed, and the rollout only brakes.
         return [_straight_braking(scene, vehicle, steps, decel) for decel in decels]
 
 
@@ -516,7 +540,9 @@ class PDMClosedPlanner:
         scene = replace(scene, vehicle=vehicle)  # one vehicle for proposals, simulation and score
         t_start = time.perf_counter()
         try:
-            return self._plan(scene, vehicle, t_start)
+            result = self._plan(scene, vehicle, t_start)
+            check_trajectory(result.trajectory)
+            return result
         except Exception as exc:  # noqa: BLE001 - a valid scene always gets a feasible plan
             trajectory = braking_fallback(scene, vehicle, self.config.trajectory_steps, self.config.fallback_decel,
                                           self.config.lqr)
@@ -540,6 +566,10 @@ class PDMClosedPlanner:
         # 2. Centreline, offset paths and IDM proposals.
         t = time.perf_counter()
         lane_id = current_lane(scene)
+        off = off_route_distance(scene, lane_id)
+        if off > OFF_ROUTE_DISTANCE:  # not PDM's case (it assumes an ego on its route): brake, reported as a fallback
+            raise ValueError(f"the ego is {off:.1f} m from the nearest route lane {lane_id!r} (more than "
+                             f"{OFF_ROUTE_DISTANCE:g} m): no proposal path starts at it")
         limit = scene.map.lanes[lane_id].speed_limit
         limit = limit if np.isfinite(limit) and limit > 0.0 else cfg.fallback_target_velocity
         paths = proposal_paths(scene, lane_id, cfg)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
@@ -35,14 +36,23 @@ from typing import Any
 
 import torch
 
+from interact.core.errors import UserError
 from interact.prediction.smart.model import ModelConfig, SmartModel
 from interact.prediction.smart.tokenizer import VOCAB_TYPES, MotionVocabulary, TokenizerConfig
 
 FORMAT = "interact-smart"
 VERSION = 1
 
+MAX_CONFIG_INT = 65_536
+"""Largest integer of a checkpoint's model / tokenizer config: the shipped model's largest is 1024 (vocabulary
+size); a config value sizes the model built before its weights are compared, so it must not size it without
+bound."""
+MAX_PARAMETERS = 50_000_000
+"""Largest model a checkpoint's configs may describe (``parameter_bound``; the shipped one has 0.25 M parameters):
+refused before the model is built, so a config cannot make the loader allocate without bound."""
 
-class CheckpointError(ValueError):
+
+class CheckpointError(UserError, ValueError):
     """A predictor checkpoint is missing, corrupt or does not match its configuration."""
 
     def __init__(self, path: str | os.PathLike, problem: str):
@@ -137,20 +147,83 @@ def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple
     for key in ("tokenizer", "model", "vocabulary", "state_dict"):
         if key not in doc:
             raise CheckpointError(path, f"missing {key!r}")
+    try:
+        model, vocab = _model_from(path, doc)
+    except CheckpointError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError, RuntimeError, OverflowError) as exc:
+        # Every known problem is named by the checks; this keeps the one-error-type promise for the rest.
+        raise CheckpointError(path, f"malformed content ({type(exc).__name__}: {exc})") from None
+    state = doc["state_dict"]
+    model.load_state_dict(state)
+    model.eval()
+    meta = {k: v for k, v in doc.items() if k != "state_dict"}
+    meta["sha256"] = actual
+    return model, vocab, meta
+
+
+def parameter_bound(cfg: ModelConfig, tok: TokenizerConfig) -> int:
+    """An upper bound of the parameter count of ``SmartModel(cfg, tok, ...)`` from the configs alone (every layer
+    counted as 12 h x h blocks, the token embeddings and output heads as 2 h per token, the relation MLP as a
+    dense square of its widths): 2-3x the true count for the shipped and the test configs."""
+    h = cfg.hidden
+    layers = cfg.map_layers + 4 * cfg.agent_layers + 4
+    relation = (8 * cfg.fourier_bands + cfg.rel_dim + cfg.rel_hidden) ** 2 * 4
+    return layers * 12 * h * h + (sum(tok.vocab_size) + 64) * h * 2 + relation
+
+
+def _check_config(path: Path, cfg) -> None:
+    """Every number of a config finite and every integer in 1..MAX_CONFIG_INT (probabilities may be 0)."""
+    for f in dataclasses.fields(cfg):
+        for v in (getattr(cfg, f.name) if isinstance(getattr(cfg, f.name), tuple) else (getattr(cfg, f.name),)):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise CheckpointError(path, f"{type(cfg).__name__}.{f.name} = {v!r} is not a number")
+            if isinstance(v, int) and not 1 <= v <= MAX_CONFIG_INT:
+                raise CheckpointError(path, f"{type(cfg).__name__}.{f.name} = {v} outside 1..{MAX_CONFIG_INT}")
+            if isinstance(v, float) and not (math.isfinite(v) and v >= 0):
+                raise CheckpointError(path, f"{type(cfg).__name__}.{f.name} = {v} is not finite and >= 0")
+
+
+def _model_from(path: Path, doc: dict) -> tuple[SmartModel, MotionVocabulary]:
+    """The model (weights not loaded) and vocabulary of a checkpoint document, every structure and value checked
+    first: configs, the vocabulary's types, shapes and finiteness, the weights' names, shapes and finiteness."""
     tok = _config_from(path, TokenizerConfig, doc["tokenizer"])
     cfg = _config_from(path, ModelConfig, doc["model"])
-    trajs = doc["vocabulary"].get("trajectories", [])
-    borrowed = doc["vocabulary"].get("borrowed", [])
+    _check_config(path, tok)
+    _check_config(path, cfg)
+    vocab_doc = doc["vocabulary"]
+    if not isinstance(vocab_doc, dict):
+        raise CheckpointError(path, f"vocabulary must be a dict, is {type(vocab_doc).__name__}")
+    trajs = vocab_doc.get("trajectories", [])
+    borrowed = vocab_doc.get("borrowed", [])
+    if not isinstance(trajs, (list, tuple)) or not isinstance(borrowed, (list, tuple)):
+        raise CheckpointError(path, "vocabulary trajectories and borrowed must be lists")
     if len(trajs) != len(VOCAB_TYPES) or len(borrowed) != len(VOCAB_TYPES):
         raise CheckpointError(path, f"vocabulary needs {len(VOCAB_TYPES)} types, has {len(trajs)}")
     for k, t in enumerate(trajs):
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+            raise CheckpointError(path, f"vocabulary {VOCAB_TYPES[k]} is not a float tensor")
         if t.ndim != 3 or t.shape[1:] != (tok.shift + 1, 3) or not 2 <= t.shape[0] <= tok.vocab_size[k]:
             raise CheckpointError(path, f"vocabulary {VOCAB_TYPES[k]} has shape {tuple(t.shape)}, config needs "
                                         f"(2..{tok.vocab_size[k]}, {tok.shift + 1}, 3)")
-    vocab = MotionVocabulary(tuple(t.double().numpy() for t in trajs), tok, tuple(bool(b) for b in borrowed))
-    traj, sizes = vocab.padded()
-    model = SmartModel(cfg, tok, torch.tensor(traj, dtype=torch.float32), torch.tensor(sizes))
+        if not torch.isfinite(t).all():
+            raise CheckpointError(path, f"vocabulary {VOCAB_TYPES[k]} has non-finite values")
+    if not all(isinstance(b, bool) for b in borrowed):
+        raise CheckpointError(path, "vocabulary borrowed must be true/false per type")
     state = doc["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                              for k, v in state.items()):
+        raise CheckpointError(path, "state_dict must map parameter names to tensors")
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:  # NaN weights loaded, then every planning cycle fell back
+        raise CheckpointError(path, f"weights are not finite: {bad[:5]}")
+    vocab = MotionVocabulary(tuple(t.double().numpy() for t in trajs), tok, tuple(borrowed))
+    traj, sizes = vocab.padded()
+    traj_t, sizes_t = torch.tensor(traj, dtype=torch.float32), torch.tensor(sizes)
+    estimate = parameter_bound(cfg, tok)
+    if estimate > MAX_PARAMETERS:  # refused before the model is built: the config is the file's, not ours
+        raise CheckpointError(path, f"the model config describes up to {estimate} parameters (limit {MAX_PARAMETERS})")
+    model = SmartModel(cfg, tok, traj_t, sizes_t)
     own = model.state_dict()
     missing, unknown = sorted(set(own) - set(state)), sorted(set(state) - set(own))
     shapes = [k for k in own if k in state and tuple(own[k].shape) != tuple(state[k].shape)]
@@ -160,8 +233,4 @@ def load_checkpoint(path: str | os.PathLike, map_location: str = "cpu") -> tuple
     for name in ("token_corners", "token_motion", "vocab_mask"):
         if not torch.equal(own[name], state[name]):
             raise CheckpointError(path, f"vocabulary does not match the weights (buffer {name} differs)")
-    model.load_state_dict(state)
-    model.eval()
-    meta = {k: v for k, v in doc.items() if k != "state_dict"}
-    meta["sha256"] = actual
-    return model, vocab, meta
+    return model, vocab
