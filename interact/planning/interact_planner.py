@@ -342,7 +342,8 @@ class InteractPlanner:
         count = len(plans)
         admissible = discrete.multiplicative[pick] >= 1.0
         if cfg.rear_gap is not None:
-            admissible &= rear_gap_ok(executed, rows, prediction, scene, vehicle, cfg.rear_gap)
+            admissible &= rear_gap_ok(executed, rows, prediction, scene, vehicle, cfg.rear_gap,
+                                      lane_heading=lane_heading_at_ego(scene, here))
         if safety_ctx is not None:  # no at-fault collision with braking agents that keep braking either
             admissible &= score_discrete(executed[None], safety_ctx, norm).no_collision[0] >= 1.0
         # Tiers: admissible (gates + rear gap) with TTC kept 3, admissible 2, inadmissible with a positive discrete
@@ -426,6 +427,13 @@ def lanes_gained(scene: Scene, here: str, lanes: list[str | None]) -> np.ndarray
     if here not in steps:
         return np.zeros(len(lanes))
     return np.array([steps[here] - steps[lane] if lane in steps else 0.0 for lane in lanes], dtype=float)
+
+
+def lane_heading_at_ego(scene: Scene, lane_id: str) -> float:
+    """Heading [rad] of lane ``lane_id``'s centreline at the ego's projection onto it."""
+    lane = scene.map.lanes[lane_id]
+    s_ego, _ = project_to_polyline(np.array([scene.ego.x, scene.ego.y]), lane.centerline, lane.arclength)
+    return float(interpolate_polyline(lane.centerline, lane.arclength, s_ego)[1])
 
 
 def _lane(anchors: AnchorSet, i: int) -> str | None:
