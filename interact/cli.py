@@ -50,7 +50,7 @@ SCORE_LEGEND = ("Per candidate plan (* = the one executed), PDM-score terms in [
 
 
 def _wrapped(text: str, indent: str = "  ") -> str:
-    return textwrap.fill(text, width=118, initial_indent=indent, subsequent_indent=indent)
+    return textwrap.fill(text, width=118, initial_indent=indent, subsequent_indent=indent, break_on_hyphens=False)
 
 
 def _jsonable(value):
@@ -183,7 +183,7 @@ def _cmd_plan(args) -> int:
     if args.png:
         from interact.viz import render_plan  # matplotlib only when a picture is asked for
 
-        render_plan(scene, result, args.png, title=f"{args.scene} - {planner.name}")
+        render_plan(scene, result, args.png, title=f"{args.scene} - {planner.name}", planner=planner.name)
         print(f"wrote {args.png}", file=sys.stderr)
     if args.json:
         print(json.dumps(result_to_json(result, planner, str(args.scene), args.seed, first.timings_ms)))
@@ -262,7 +262,7 @@ def _cmd_render(args) -> int:
     try:
         path, planner = find_run_log(args.run_dir, args.scenario, args.planner)
         log = RunLog.load(path)
-        if args.scenario is not None and log.scenario_id != args.scenario:
+        if (Path(args.run_dir) / "run.json").is_file() and args.scenario not in (None, log.scenario_id):
             return _usage_error(f"render: {path.parent} is the run log of {log.scenario_id!r}, not of "
                                 f"{args.scenario!r}")
         out = Path(args.output) if args.output else (
@@ -604,7 +604,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "are copied to <stem>_files/ beside it")
     p.add_argument("--videos", type=_video_count, default=0, metavar="N|all",
                    help="render this many missing videos from the run logs first, or 'all' (default 0)")
-    p.add_argument("--format", choices=("gif", "mp4"), default="mp4", help="format of the videos rendered")
+    p.add_argument("--format", choices=("gif", "mp4"), default=None,
+                   help="format of the videos rendered (default: mp4 where the [mp4] extra is installed, else gif)")
     p.set_defaults(func=_cmd_report)
 
     p = command("latency", "per-stage planning latency (median, p95) on the reference scene, with PDM-Closed's "

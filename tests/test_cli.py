@@ -26,7 +26,10 @@ def test_plan_json_has_the_documented_fields(capsys):
 def test_plan_summary_for_pdm_closed(capsys):
     assert main(["plan", str(REFERENCE_SCENE_PATH), "--planner", "pdm-closed"]) == 0
     text = capsys.readouterr().out
-    assert "planner pdm-closed" in text and "timings:" in text
+    assert "planner pdm-closed" in text and "timings (warm cycle):" in text and "first cycle of this process" in text
+    # Full column names or a legend line: every short header is explained under the table.
+    text = " ".join(text.split())
+    assert "speed-lim: speed-limit compliance" in text and "drivable: drivable-area compliance" in text
 
 
 @pytest.mark.parametrize("content", ["{not json", '{"format": "interact-scene", "version": 99}', ""])
@@ -73,10 +76,69 @@ def test_plan_png(tmp_path, capsys):
 
 @pytest.mark.parametrize("command", ["plan", "latency"])
 def test_idm_is_a_clear_error_outside_the_simulator(capsys, command):
+    """plan / latency offer only the planners that plan a scene; SUMO's driver is named as the simulator's."""
     argv = [command, str(REFERENCE_SCENE_PATH)] if command == "plan" else [command]
-    assert main([*argv, "--planner", "idm"]) == 2
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--planner", "idm"])
+    assert exit_info.value.code == 2
     err = capsys.readouterr().err
-    assert err.startswith("error: --planner idm:") and "interact bench" in err and "Traceback" not in err
+    assert "idm is SUMO's own driver" in err and "interact bench" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", ["plan", "latency"])
+def test_scene_planner_choices_exclude_the_sumo_driver(capsys, command):
+    with pytest.raises(SystemExit):
+        main([command, "--help"])
+    assert "{interact,pdm-closed}" in capsys.readouterr().out
+
+
+def test_cli_names_mirror_the_registries():
+    """The CLI lists the names its options accept without importing the planners; they must be the registries'."""
+    from interact import cli
+    from interact.bench.runner import DEFAULT_TIMEOUT_S
+    from interact.planning import registry
+
+    assert cli.PLANNERS == registry.PLANNERS and cli.SUMO_DRIVER == registry.SUMO_DRIVER
+    assert cli.BENCH_PLANNERS == registry.BENCH_PLANNERS and cli.PREDICTORS == tuple(registry.PREDICTORS)
+    assert cli.DEFAULT_TIMEOUT_S == DEFAULT_TIMEOUT_S
+
+
+def test_plan_points_a_recording_to_interact_import(tmp_path, capsys):
+    xml = tmp_path / "scenario.xml"
+    xml.write_text("<commonRoad/>")
+    assert main(["plan", str(xml)]) == 2
+    err = capsys.readouterr().err
+    assert "is a recording, not a scene file" in err and "interact import commonroad" in err
+    assert main(["plan", str(tmp_path)]) == 2
+    assert "interact import av2" in capsys.readouterr().err
+
+
+def test_import_names_a_folder_as_a_folder(tmp_path, capsys):
+    (tmp_path / "a.xml").write_text("<commonRoad/>")
+    assert main(["import", "commonroad", str(tmp_path), "-o", str(tmp_path / "s.json")]) == 2
+    err = capsys.readouterr().err
+    assert "is a folder; name one CommonRoad .xml file in it (a.xml)" in err
+    assert main(["import", "av2", str(tmp_path / "a.xml"), "-o", str(tmp_path / "s.json")]) == 2
+    assert "is a file; name the scenario's folder" in capsys.readouterr().err
+    assert main(["import", "av2", str(tmp_path / "nope"), "-o", str(tmp_path / "s.json")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_version_names_sumo_numba_and_torch(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    text = capsys.readouterr().out
+    assert text.startswith("interact 0.1.0") and "SUMO 1." in text and "numba 0." in text and "torch " in text
+
+
+def test_missing_optional_package_names_its_extra(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "torch", None)  # `import torch` raises ModuleNotFoundError
+    monkeypatch.delitem(sys.modules, "interact.prediction.smart.predictor", raising=False)
+    monkeypatch.delitem(sys.modules, "interact.prediction.smart", raising=False)
+    assert main(["plan", str(REFERENCE_SCENE_PATH), "--predictor", "smart"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install -e '.[smart]'" in err and "download.pytorch.org/whl/cpu" in err
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -122,7 +184,12 @@ def test_bench_runs_the_tune_suite_on_the_reserved_seeds(tmp_path, capsys):
     (row,) = read_results(out / "results.parquet")
     assert (row["suite"], row["scenario_id"], row["seed"], row["status"]) == ("tune", SUITES["tune"][0].id, 2001, "ok")
     assert "lane_changes_to_goal" in row and "plan_consistency_2s_m" not in row  # SUMO's driver has no plans
-    assert "tune" in capsys.readouterr().out
+    text = " ".join(capsys.readouterr().out.split())
+    assert "tune" in text and "at-fault: no at-fault collision" in text  # the table's legend
+    # --resume keeps the finished run and says so.
+    assert main(["bench", "--suite", "tune", "--planner", "idm", "--limit", "1", "--workers", "0", "--resume",
+                 "--out", str(out)]) == 0
+    assert "--resume: 1 finished runs kept, 0 run now (1 in all)" in capsys.readouterr().out
 
 
 def test_scenarios_export_round_trip(tmp_path, capsys):

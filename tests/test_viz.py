@@ -144,31 +144,48 @@ def test_rendering_never_imports_pyplot():
 def test_frames_have_one_size_and_show_the_step(run_log):
     frames = RunFrames(run_log, VideoConfig(width_px=640, height_px=360))
     images = [frames.frame(t) for t in (0, 10, run_log.num_steps - 1)]
-    assert all(im.shape == (360, 640, 3) and im.dtype == np.uint8 for im in images)
+    # The map's height is what the road band needs (a six-lane road: less than the most allowed), the same in every
+    # frame; the caption strip below it shows the time.
+    assert 200 <= frames.height_px <= 360 and frames.height_px % 2 == 0
+    assert all(im.shape == (frames.height_px, 640, 3) and im.dtype == np.uint8 for im in images)
     assert all(len(np.unique(im.reshape(-1, 3), axis=0)) >= 20 for im in images)
     assert not np.array_equal(images[0], images[1])
-    caption = frames.ax.texts[-1].get_text()
+    caption = frames.fig.texts[-1].get_text()
     assert f"t = {(run_log.num_steps - 1) * run_log.dt:5.1f} s" in caption and "m/s" in caption
 
 
-def test_mp4_has_one_frame_per_step(run_log, tmp_path):
+def test_the_road_fills_the_frame(run_log):
+    """Framed on the action: the road band covers most of the map area (a fixed 90 m x 50 m view left ~60 % of a
+    highway frame blank)."""
+    frames = RunFrames(run_log)
+    frames.draw(0)
+    (y0, y1) = frames.ax.get_ylim()
+    road = np.concatenate([p for p in run_log.map.drivable_polygons])
+    covered = (min(road[:, 1].max(), y1) - max(road[:, 1].min(), y0)) / (y1 - y0)
+    assert covered > 0.6
+
+
+def test_mp4_has_one_frame_per_step_and_holds_the_outcome(run_log, tmp_path):
     import imageio.v2 as imageio
 
     path = tmp_path / "run.mp4"
-    assert write_video(run_log, path) == run_log.num_steps
+    held = 20  # VideoConfig.hold_s 2 s at 10 fps
+    assert write_video(run_log, path) == run_log.num_steps + held
     with imageio.get_reader(path, format="FFMPEG") as reader:
-        assert reader.count_frames() == run_log.num_steps
-        assert reader.get_data(0).shape == (540, 960, 3)
+        assert reader.count_frames() == run_log.num_steps + held
+        height, width, _ = reader.get_data(0).shape
+        assert width == 960 and height <= 540
 
 
 def test_gif_with_stride(run_log, tmp_path):
     from PIL import Image
 
     path = tmp_path / "run.gif"
-    expected = len(range(0, run_log.num_steps, 3))
-    assert write_video(run_log, path, config=VideoConfig(stride=3, width_px=480, height_px=270)) == expected
+    config = VideoConfig(stride=3, width_px=480, height_px=270, hold_s=0.0)
+    expected = len(range(0, run_log.num_steps - 1, 3)) + 1  # every third step, ending on the last
+    assert write_video(run_log, path, config=config) == expected
     with Image.open(path) as gif:
-        assert gif.n_frames == expected and gif.size == (480, 270)
+        assert gif.n_frames == expected and gif.size == (480, RunFrames(run_log, config).height_px)
 
 
 def test_plans_survive_the_log_file_and_version_1_logs_still_render(run_log, tmp_path):
@@ -182,7 +199,7 @@ def test_plans_survive_the_log_file_and_version_1_logs_still_render(run_log, tmp
     path.write_text(json.dumps({**doc, "version": 1}))
     v1 = RunLog.load(path)
     assert v1.plan_xy is None
-    assert write_video(v1, tmp_path / "v1.gif", config=VideoConfig(stride=10)) == 3
+    assert write_video(v1, tmp_path / "v1.gif", config=VideoConfig(stride=10, hold_s=0.0)) == 3
 
 
 def _results_dir(tmp_path, log):
@@ -195,7 +212,7 @@ def test_cli_render_writes_the_video_where_the_report_looks(run_log, tmp_path, c
     root = _results_dir(tmp_path, run_log)
     assert main(["render", str(root), "--scenario", "s1", "--format", "gif", "--stride", "5"]) == 0
     assert (root / "videos" / "interact" / "s1.gif").is_file()
-    assert "5 frames" in capsys.readouterr().out
+    assert "25 frames" in capsys.readouterr().out  # steps 0, 5, 10, 15, 20, then 20 held for 2 s
 
 
 @pytest.mark.parametrize("args, message", [
@@ -218,3 +235,50 @@ def test_cli_render_corrupt_log(run_log, tmp_path, capsys):
     (root / "logs" / "interact" / "s1" / "run.npz").write_bytes(b"not an archive")
     assert main(["render", str(root), "--scenario", "s1"]) == 2
     assert "error: invalid run log" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------- what a view explains
+def _pixel_boxes(ax, corners):
+    px = [ax.transData.transform(c) for c in corners]
+    return [(p.min(axis=0), p.max(axis=0)) for p in px]
+
+
+def test_view_has_coordinates_and_scores_sit_off_the_vehicles(reference):
+    from matplotlib.text import Text
+
+    from interact.core.geometry import box_corners
+
+    result = InteractPlanner(FAST).plan(reference)
+    fig = render_plan(reference, result)
+    ax = fig.axes[0]
+    assert ax.get_xlabel() == "x [m]" and ax.get_ylabel() == "y [m]" and len(ax.get_xticks()) >= 3
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    a = reference.agents
+    boxes = _pixel_boxes(ax, box_corners(a.current_xy(), a.heading[:, -1], a.length, a.width))
+    labels = [t for t in ax.texts if t.get_text().startswith("#")]
+    assert len(labels) == len(result.refined)
+    for label in labels:
+        ext = Text.get_window_extent(label, renderer)  # the text itself, not its leader line to the plan's end
+        for lo, hi in boxes:
+            overlap_w = min(ext.x1, hi[0]) - max(ext.x0, lo[0])
+            overlap_h = min(ext.y1, hi[1]) - max(ext.y0, lo[1])
+            assert overlap_w <= 1.0 or overlap_h <= 1.0, f"{label.get_text()} covers a vehicle"
+
+
+def test_view_is_framed_on_the_ego_and_its_plans(reference):
+    """The view holds the plans and the agents near them, not the whole 60 m window of road."""
+    result = InteractPlanner(FAST).plan(reference)
+    ax = render_plan(reference, result).axes[0]
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    ends = result.refined[:, -1, :2]
+    assert np.all((ends[:, 0] > x0) & (ends[:, 0] < x1) & (ends[:, 1] > y0) & (ends[:, 1] < y1))
+    assert y1 - y0 < 0.5 * (x1 - x0)  # a three-lane road stays a strip
+
+
+def test_pdm_closed_key_names_proposals(reference):
+    fig = render_plan(reference, PDMClosedPlanner().plan(reference), planner="pdm-closed")
+    texts = _key_texts(fig)
+    assert any(t.startswith("PDM-Closed's proposals") for t in texts)
+    assert "proposal (#k score at its end)" in texts and not any("refined plan" in t for t in texts)
+    assert not any("anchor" in t for t in texts)

@@ -2,8 +2,9 @@
 
 Rendering goes through ``matplotlib.figure.Figure`` + ``FigureCanvasAgg`` only: no pyplot, so no
 global figure registry, no GUI backend, and it is safe in worker processes and without a display.
-The axes are placed by hand (no layout engine, no ticks: a scale bar gives the size), which halves the
-cost of a frame and makes the image size a function of the view alone.
+The axes are placed by hand (no layout engine), which halves the cost of a frame and makes the image size a
+function of the view alone; they carry the scene's world coordinates in metres (and a scale bar). Text on the
+map (the plans' scores, the ego's name) is placed where it covers no vehicle and no other text.
 """
 
 from __future__ import annotations
@@ -36,11 +37,13 @@ from interact.viz.draw import (
 _WIDTH_IN = 13.0
 _DPI = 100
 _TITLE_IN = 0.62  # two title lines (three when the planner fell back: the third overlaps the map's top edge)
-_MIN_VIEW_M = 24.0  # shortest side of the view: a highway strip should still show some context
-_PAD_M = 4.0
+_MIN_VIEW_M = 30.0  # shortest side of the view: a highway strip should still show some context
+_PAD_M = 5.0
+_CONTEXT_M = 20.0  # agents this close to the ego or a plan frame the view with them
+_AXIS_IN = (0.55, 0.32)  # room for the y and x tick labels [in]
 _FADE_CHUNKS = 5
-_LABELLED_PLANS = 8
-_KEY_ROW_IN = 0.19  # key row pitch [in]  # up to this many plans get their score written at their end on the map
+_LABELLED_PLANS = 8  # up to this many plans get their score written at their end on the map
+_KEY_ROW_IN = 0.19  # key row pitch [in]
 
 
 def render_plan(
@@ -52,14 +55,15 @@ def render_plan(
     show_predictions: bool = True,
     show_samples: bool = True,
     title: str | None = None,
+    planner: str | None = None,
 ) -> Figure:
     """Draw one planning cycle (or, with ``result`` None, the scene alone) and return the figure; write it as a
     PNG when ``path`` is given.
 
-    Frame: the scene's world frame (1 m = 1 m on both axes), cropped to a window of ``radius`` [m]
-    around the ego box centre and then tightened to what is in it (road, agents, plans), so a highway
-    strip is not drawn as a mostly empty square. The pixel size depends only on that view and the
-    number of anchors (13 in at 100 dpi wide).
+    Frame: the scene's world frame (1 m = 1 m on both axes, ticks in metres), framed on the ego, its plans and
+    the agents within 20 m of either (all inside a window of ``radius`` [m] around the ego box centre), so a
+    stopped ego's short plans are not lost in a whole junction and a highway strip is not drawn as a mostly
+    empty square. The pixel size depends only on that view and the number of anchors (13 in at 100 dpi wide).
 
     Shown: drivable area and lane polygons (light grey; route lanes light blue), dashed lane
     centrelines, crosswalks (hatched), the goal, agents as oriented boxes coloured by type with a dark
@@ -73,25 +77,32 @@ def render_plan(
     only plan there is when the planner fell back). Ego plans are drawn as box-centre paths so they
     compare directly with the agents' centre paths. The key lists each anchor's label and total score
     (selected marked with *), its progress and the multiplicative terms that zeroed it; ``title``
-    (default: the scene's name) heads the title, followed by time, ego speed and stage timings.
+    (default: the scene's name) heads the title, followed by time, ego speed and stage timings. ``planner``
+    (default: inferred from ``result``) names the candidates in the key: INTERACT's anchors and refined plans,
+    PDM-Closed's proposals.
     """
     vehicle = scene.vehicle
     ego_c = scene.ego.center_xy(vehicle)
     lo, hi = _view_bounds(scene, result, ego_c, radius)
     extent = hi - lo
-    map_h = float(np.clip(_WIDTH_IN * extent[1] / extent[0], 2.5, 10.0))
+    map_w = _WIDTH_IN - _AXIS_IN[0] - 0.15
+    map_h = float(np.clip(map_w * extent[1] / extent[0], 2.5, 10.0))
     num_anchors = len(result.refined) if result is not None else 0
     key_h = 0.45 + _KEY_ROW_IN * max(num_anchors, 7)
-    height = _TITLE_IN + map_h + key_h
+    height = round((_TITLE_IN + map_h + _AXIS_IN[1] + key_h) * _DPI) / _DPI  # whole pixels: the PNG's size
+    pdm = _is_pdm(result, planner)
 
     fig = Figure(figsize=(_WIDTH_IN, height), dpi=_DPI)
     FigureCanvasAgg(fig)
-    ax = fig.add_axes((0.01, key_h / height, 0.98, map_h / height))
+    ax = fig.add_axes((_AXIS_IN[0] / _WIDTH_IN, (key_h + _AXIS_IN[1]) / height, map_w / _WIDTH_IN, map_h / height))
     ax.set_aspect("equal", adjustable="box")
     ax.set_xlim(lo[0], hi[0])
     ax.set_ylim(lo[1], hi[1])
-    ax.set_xticks([])
-    ax.set_yticks([])
+    ax.tick_params(labelsize=7, direction="in", pad=2, length=3)
+    ax.set_xlabel("x [m]", fontsize=7, labelpad=1)
+    ax.set_ylabel("y [m]", fontsize=7, labelpad=1)
+    ax.apply_aspect()  # the final box, so that text can be placed in pixels below
+    placer = _LabelPlacer(ax)
 
     colours = anchor_colours(num_anchors)
     draw_map(ax, scene.map, scene.route.lane_ids, scene.route.goal_xy, lo, hi)
@@ -104,12 +115,16 @@ def render_plan(
     draw_agents(ax, a.current_xy()[visible], a.heading[visible, -1], a.length[visible], a.width[visible],
                 a.types[visible], [a.ids[i] for i in visible],
                 np.stack([a.vx[visible, -1], a.vy[visible, -1]], axis=-1))
+    placer.block(box_corners(a.current_xy()[visible], a.heading[visible, -1], a.length[visible], a.width[visible]))
+    ego_box = box_corners(ego_c[None], np.array([scene.ego.heading]), np.array([vehicle.length]),
+                          np.array([vehicle.width]))
+    placer.block(ego_box)
     if result is not None:
-        _draw_plans(ax, scene, result, colours)
-    draw_ego(ax, ego_c, scene.ego.heading, vehicle)
+        _draw_plans(ax, scene, result, colours, placer)
+    draw_ego(ax, ego_c, scene.ego.heading, vehicle, label_xy=placer.place_text(ego_c, "ego", 8, around=ego_box[0]))
     draw_scale_bar(ax, lo, hi)
 
-    _draw_key(fig, result, colours, key_h / height, a.types[visible])
+    _draw_key(fig, result, colours, key_h / height, a.types[visible], pdm)
     ax.set_title(_title(scene, result, title), fontsize=10, loc="left")
     if path is not None:
         fig.savefig(Path(path), format="png")
@@ -118,22 +133,22 @@ def render_plan(
 
 def _view_bounds(scene: Scene, result: PlanResult | None, ego_c: np.ndarray, radius: float
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Bounding box of the content inside the ``radius`` window around the ego, padded."""
+    """The view [lo, hi] (2,) [m]: the ego, its plans and the agents within ``_CONTEXT_M`` of either, inside the
+    ``radius`` window around the ego, padded, its longer side grown to ``_MIN_VIEW_M`` and its shorter to half
+    that."""
     win_lo, win_hi = ego_c - radius, ego_c + radius
-    boxes = [np.stack([ego_c, ego_c])]
-    for poly in scene.map.drivable_polygons + tuple(scene.map.crosswalks):
-        b_lo, b_hi = np.maximum(poly.min(axis=0), win_lo), np.minimum(poly.max(axis=0), win_hi)
-        if np.all(b_lo <= b_hi):
-            boxes.append(np.stack([b_lo, b_hi]))
     plans = [] if result is None else [result.trajectory.poses[:, :2]] + [
         states[..., :2].reshape(-1, 2) for states in (result.anchors, result.refined)]
-    for pts in plans + [scene.agents.current_xy()]:
-        inside = pts[np.all((pts >= win_lo) & (pts <= win_hi), axis=1)]
-        if len(inside):
-            boxes.append(np.stack([inside.min(axis=0), inside.max(axis=0)]))
-    stacked = np.concatenate(boxes)
-    lo, hi = stacked.min(axis=0) - _PAD_M, stacked.max(axis=0) + _PAD_M
-    grow = np.maximum(_MIN_VIEW_M - (hi - lo), 0.0) / 2
+    focus = np.concatenate([ego_c[None], *plans])
+    focus = focus[np.all((focus >= win_lo) & (focus <= win_hi), axis=1)]
+    agents = scene.agents.current_xy()[scene.agents.valid[:, -1]]
+    near = np.hypot(*(agents[:, None] - focus[None, ::5]).transpose(2, 0, 1)).min(axis=1) <= _CONTEXT_M
+    pts = np.concatenate([focus, agents[near]])
+    pts = pts[np.all((pts >= win_lo) & (pts <= win_hi), axis=1)]
+    lo, hi = pts.min(axis=0) - _PAD_M, pts.max(axis=0) + _PAD_M
+    # The longer side at least _MIN_VIEW_M, the shorter half of it: a road strip stays a strip.
+    least = np.where(hi - lo >= (hi - lo).max(), _MIN_VIEW_M, _MIN_VIEW_M / 2)
+    grow = np.maximum(least - (hi - lo), 0.0) / 2
     return lo - grow, hi + grow
 
 
@@ -190,7 +205,7 @@ def _joined(paths: np.ndarray) -> np.ndarray:
     return np.concatenate([paths, gap], axis=1).reshape(-1, 2)
 
 
-def _draw_plans(ax, scene: Scene, result: PlanResult, colours: list) -> None:
+def _draw_plans(ax, scene: Scene, result: PlanResult, colours: list, placer: _LabelPlacer) -> None:
     vehicle = scene.vehicle
     same = result.anchors.shape == result.refined.shape and np.allclose(result.anchors, result.refined)
     reach = np.hypot(*(result.refined[:, -1, :2] - result.refined[:, 0, :2]).T) if len(colours) else np.zeros(0)
@@ -204,9 +219,12 @@ def _draw_plans(ax, scene: Scene, result: PlanResult, colours: list) -> None:
             ax.plot(*plan.T, color=colour, linewidth=1.6, zorder=4)
         ax.plot(*plan[-1], "o", color=colour, markeredgecolor="black", markersize=5, zorder=5.7)
         if total is not None and k < len(total) and len(colours) <= _LABELLED_PLANS:
-            ax.annotate(f"#{k} {total[k]:.2f}", plan[-1], xytext=(5, 3), textcoords="offset points", fontsize=7,
-                        color=colour, fontweight="bold", zorder=9,
-                        bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.6, "pad": 0.5})
+            text = f"#{k} {total[k]:.2f}"
+            at = placer.place_text(plan[-1], text, 7)
+            ax.annotate(text, plan[-1], xytext=at, textcoords="data", fontsize=7, color=colour, fontweight="bold",
+                        ha="center", va="center", zorder=9,
+                        arrowprops={"arrowstyle": "-", "color": colour, "linewidth": 0.6, "shrinkA": 0, "shrinkB": 2},
+                        bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.75, "pad": 0.5})
     traj = result.trajectory
     heading = traj.poses[:, 2]
     d = vehicle.rear_axle_to_center
@@ -225,6 +243,69 @@ def _draw_plans(ax, scene: Scene, result: PlanResult, colours: list) -> None:
                                          linestyles="--", zorder=5))
 
 
+def _is_pdm(result: PlanResult | None, planner: str | None) -> bool:
+    """Whether the candidates are PDM-Closed's proposals: named by ``planner``, else recognised by their lateral
+    offsets in ``result.extras``."""
+    if planner is not None:
+        return planner == "pdm-closed"
+    return result is not None and result.extras.get("lateral_offsets") is not None
+
+
+class _LabelPlacer:
+    """Places short texts on the map where they cover no blocked area (vehicle boxes) and no text placed before:
+    the first free spot of a ring of candidates around the anchor point, the least covered one where none is
+    free. Works in the axes' pixels (``ax.apply_aspect`` done)."""
+
+    _PT = 1.0 / 72.0
+
+    def __init__(self, ax):
+        self.ax = ax
+        self.taken: list[np.ndarray] = []  # (4,) x0, y0, x1, y1 [px]
+
+    def block(self, corners: np.ndarray) -> None:
+        """Block the boxes ``corners`` (N, 4, 2) [m]."""
+        for box in corners:
+            px = self.ax.transData.transform(box)
+            self.taken.append(np.concatenate([px.min(axis=0), px.max(axis=0)]))
+
+    def place_text(self, xy: np.ndarray, text: str, size_pt: float, around: np.ndarray | None = None) -> np.ndarray:
+        """The centre [m] (2,) for ``text`` at ``size_pt`` next to ``xy`` (or next to the box ``around`` (4, 2) [m]),
+        now taken."""
+        ax = self.ax
+        dpi = ax.figure.dpi
+        w, h = (0.7 * len(text) + 1.0) * size_pt * self._PT * dpi, 1.6 * size_pt * self._PT * dpi
+        if around is not None:
+            px = ax.transData.transform(around)
+            b_lo, b_hi = px.min(axis=0), px.max(axis=0)
+            mid = 0.5 * (b_lo + b_hi)
+            half = 0.5 * (b_hi - b_lo)
+            ring = [(0.0, -(half[1] + 0.7 * h)), (0.0, half[1] + 0.7 * h), (-(half[0] + 0.6 * w), 0.0),
+                    (half[0] + 0.6 * w, 0.0)]
+        else:
+            mid = ax.transData.transform(np.asarray(xy, dtype=float)[None])[0]
+            ring = [(s * (0.5 * w + 6.0 * k), v * (0.5 * h + 4.0 * k + 2.0)) for k in (1, 2, 4, 8, 12)
+                    for s, v in ((1, 1), (1, -1), (-1, 1), (-1, -1), (0, 2), (0, -2))]
+        view = ax.bbox
+        best, best_cost = None, np.inf
+        for dx, dy in ring:
+            c = mid + (dx, dy)
+            box = np.array([c[0] - w / 2, c[1] - h / 2, c[0] + w / 2, c[1] + h / 2])
+            outside = box[0] < view.x0 or box[1] < view.y0 or box[2] > view.x1 or box[3] > view.y1
+            cost = sum(_overlap(box, t) for t in self.taken) + (1e6 if outside else 0.0)
+            if cost < best_cost:
+                best, best_cost = box, cost
+            if cost == 0.0:
+                break
+        self.taken.append(best)
+        centre = 0.5 * (best[:2] + best[2:])
+        return ax.transData.inverted().transform(centre[None])[0]
+
+
+def _overlap(a: np.ndarray, b: np.ndarray) -> float:
+    """Overlap area [px^2] of two boxes (4,) x0, y0, x1, y1."""
+    return float(max(0.0, min(a[2], b[2]) - max(a[0], b[0])) * max(0.0, min(a[3], b[3]) - max(a[1], b[1])))
+
+
 def _anchor_label(result: PlanResult, k: int) -> str:
     labels = result.extras.get("anchor_labels")
     if labels is not None and k < len(labels):
@@ -235,7 +316,8 @@ def _anchor_label(result: PlanResult, k: int) -> str:
     return f"anchor {k}"
 
 
-def _draw_key(fig: Figure, result: PlanResult | None, colours: list, top: float, types: np.ndarray) -> None:
+def _draw_key(fig: Figure, result: PlanResult | None, colours: list, top: float, types: np.ndarray,
+              pdm: bool = False) -> None:
     """The anchor table (left) and the key of styles and of the agent ``types`` shown (right, two columns) below
     the map, whose bottom is at figure fraction ``top``. Rows are placed by hand (``_key_rows``): matplotlib's
     legends lay out every entry twice and cost a third of a frame."""
@@ -254,13 +336,16 @@ def _draw_key(fig: Figure, result: PlanResult | None, colours: list, top: float,
         rows.append(Line2D([], [], color=colour, linewidth=3.5 if k == result.selected else 1.6))
         rows[-1].set_label(text)
     if rows:
-        _key_rows(fig, rows, "anchors (* = selected)", 0.012, top, monospace=True)
+        title = "PDM-Closed's proposals: IDM at a target speed along a lateral offset (* = selected)" if pdm else \
+            "INTERACT's anchors, each refined by CEM (* = selected)"
+        _key_rows(fig, rows, title, 0.012, top, monospace=True)
     styles = []
     if result is not None:
         if not (result.anchors.shape == result.refined.shape and np.allclose(result.anchors, result.refined)):
             styles.append(Line2D([], [], color="black", linestyle="--", linewidth=1.2, label="anchor"))
+        plan_label = "proposal (#k score at its end)" if pdm else "refined plan (#k score at its end)"
         styles += [
-            Line2D([], [], color="black", linewidth=1.6, label="refined plan (#k score at its end)"),
+            Line2D([], [], color="black", linewidth=1.6, label=plan_label),
             Line2D([], [], color="black", linewidth=3.5, marker="o", markerfacecolor="white",
                    label="selected (dot = 1 s)"),
             Line2D([], [], color="black", linestyle=":", linewidth=1.2, label="output trajectory"),

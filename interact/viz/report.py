@@ -32,21 +32,16 @@ from matplotlib.figure import Figure
 from interact.bench.runner import OK, read_results, summarize
 from interact.sim.log import RunLog
 from interact.viz.draw import anchor_colours
+from interact.viz.names import TERM_LEGEND, term_header
 from interact.viz.runs import RunLookupError, video_path
-from interact.viz.video import FORMATS, VideoConfig, write_video
+from interact.viz.video import FORMATS, VideoConfig, default_format, write_video
 
-COLUMNS = (
-    ("At-fault", "no_ego_at_fault_collisions"),
-    ("TTC", "time_to_collision_within_bound"),
-    ("DAC", "drivable_area_compliance"),
-    ("Direction", "driving_direction_compliance"),
-    ("Making progress", "ego_is_making_progress"),
-    ("Progress", "ego_progress_along_expert_route"),
-    ("Comfort", "ego_is_comfortable"),
-    ("Speed limit", "speed_limit_compliance"),
-    ("Lane change", "lane_changes_to_goal"),
-)
-"""(header, results column) of the metric columns, nuPlan's names shortened; Score follows them."""
+COLUMNS = tuple((term_header(col), col) for col in (
+    "no_ego_at_fault_collisions", "time_to_collision_within_bound", "drivable_area_compliance",
+    "driving_direction_compliance", "ego_is_making_progress", "ego_progress_along_expert_route", "ego_is_comfortable",
+    "speed_limit_compliance", "lane_changes_to_goal"))
+"""(header, results column) of the metric columns: the CLI's short names (``interact.viz.names``), each header
+carrying the full name as its tooltip; Score follows them."""
 SWEEPS = (("lambda", "cem.trust_region_weight", "trust-region weight λ"), ("N", "anchors.num_anchors", "anchors N"))
 """(name, config key, axis label) of the sweeps plotted when planners differing only in that key are present."""
 
@@ -59,7 +54,9 @@ th,td{border:1px solid #d0d0d0;padding:3px 7px;text-align:right}th{background:#f
 td.l,th.l{text-align:left}td.l:first-child{white-space:nowrap}tr.failed td{background:#fdecea}
 pre{background:#f7f7f7;border:1px solid #ddd;padding:8px;font-size:12px;overflow-x:auto}
 img.plot{max-width:100%;border:1px solid #eee}.note{color:#555;font-size:13px}
-video{max-width:100%;border:1px solid #ccc}div.wide{overflow-x:auto}
+video{max-width:100%;border:1px solid #ccc}
+div.wide{overflow:auto;max-width:100%;max-height:75vh;border:1px solid #e4e4e4}div.wide table{margin:0}
+div.wide thead th{position:sticky;top:0;z-index:1}
 """
 _SCRIPT = """
 document.querySelectorAll('video').forEach(function (v) {
@@ -96,7 +93,10 @@ def _png(fig: Figure) -> str:
 def _table(header: list[str], rows: Iterable[list[str]], left: int = 1, row_classes: Iterable[str] = ()) -> str:
     """An HTML table; the first ``left`` columns are left-aligned (names), cells are HTML already."""
     classes = list(row_classes)
-    head = "".join(f'<th class="l">{h}</th>' if i < left else f"<th>{h}</th>" for i, h in enumerate(header))
+    full = {term_header(col): col for _, col in COLUMNS}
+    tips = [f' title="{full[h]}"' if h in full else "" for h in header]
+    head = "".join(f'<th class="l"{t}>{h}</th>' if i < left else f"<th{t}>{h}</th>"
+                   for i, (h, t) in enumerate(zip(header, tips, strict=True)))
     body = []
     for r, cells in enumerate(rows):
         cls = f' class="{classes[r]}"' if r < len(classes) and classes[r] else ""
@@ -116,7 +116,7 @@ def _summary_table(summary: dict[str, Any], group: str | None) -> str:
             cells = [_esc(planner)] + ([_esc(value)] if group else []) + [str(sub["scenarios"]), str(sub["failed"])]
             cells += [_fmt(sub["terms"].get(col)) for _, col in COLUMNS] + [f"<b>{sub['score']:.3f}</b>"]
             rows.append(cells)
-    return _table(header, rows, left=2 if group else 1)
+    return f'<div class="wide">{_table(header, rows, left=2 if group else 1)}</div>'
 
 
 def _scenario_table(rows: list[dict[str, Any]], videos: dict[tuple[str, str], str]) -> str:
@@ -235,36 +235,43 @@ def _sweep_plot(name: str, points: list[tuple[float, float, str]]) -> Figure:
 
 # ---------------------------------------------------------------------------------------------- page
 def _collect_videos(results: Path, rows: list[dict[str, Any]], assets: Path, render: int,
-                    video_format: str) -> dict[tuple[str, str], str]:
+                    video_format: str, progress: bool = False) -> dict[tuple[str, str], str]:
     """(planner, scenario) -> link relative to the page of its video, copied into ``assets``; renders up to
-    ``render`` missing ones (ok rows in table order, -1: all) from their run logs first."""
-    links = {}
-    budget = render
-    for r in rows:
-        if r["status"] != OK:
-            continue
+    ``render`` missing ones (ok rows in table order, -1: all) from their run logs first, with the run's score in
+    the outcome, and a progress bar on stderr with ``progress``."""
+    from tqdm import tqdm
+
+    def found(key: tuple[str, str]) -> Path | None:
+        return next((video_path(results, *key, fmt) for fmt in FORMATS if video_path(results, *key, fmt).is_file()),
+                    None)
+
+    ok = [r for r in rows if r["status"] == OK]
+    missing = [r for r in ok if found((r["planner"], r["scenario_id"])) is None]
+    todo = missing if render < 0 else missing[:render]
+    for r in tqdm(todo, desc="report videos", unit="video", disable=not progress or not todo):
         key = (r["planner"], r["scenario_id"])
-        found = next((video_path(results, *key, fmt) for fmt in FORMATS
-                      if video_path(results, *key, fmt).is_file()), None)
-        if found is None and budget != 0:
-            found = video_path(results, *key, video_format)
-            write_video(RunLog.load(results / "logs" / key[0] / key[1]), found, video_format, VideoConfig())
-            budget -= 1
-        if found is not None:
-            target = assets / "videos" / key[0] / found.name
+        write_video(RunLog.load(results / "logs" / key[0] / key[1]), video_path(results, *key, video_format),
+                    video_format, VideoConfig(), score=r["score"], progress=progress)
+    links = {}
+    for r in ok:
+        key = (r["planner"], r["scenario_id"])
+        source = found(key)
+        if source is not None:
+            target = assets / "videos" / key[0] / source.name
             target.parent.mkdir(parents=True, exist_ok=True)
-            if target.resolve() != found.resolve():
-                shutil.copyfile(found, target)
-            links[key] = f"{assets.name}/videos/{key[0]}/{found.name}"
+            if target.resolve() != source.resolve():
+                shutil.copyfile(source, target)
+            links[key] = f"{assets.name}/videos/{key[0]}/{source.name}"
     return links
 
 
 def build_report(results_dir: str | os.PathLike, out: str | os.PathLike | None = None, videos: int = 0,
-                 video_format: str = "mp4") -> Path:
+                 video_format: str | None = None, progress: bool = False) -> Path:
     """Write the report of the benchmark folder ``results_dir`` to ``out`` (default ``results_dir/report.html``)
     and its videos to ``<stem>_files/`` next to it; return the page's path. ``videos``: how many missing videos to
-    render from the run logs first (-1: all), as ``video_format``. Raises ``RunLookupError`` when the folder or
-    its ``results.parquet`` is missing."""
+    render from the run logs first (-1: all), as ``video_format`` (default: ``video.default_format()``), with
+    progress bars on stderr when ``progress``. The page names the side folder. Raises ``RunLookupError`` when the
+    folder or its ``results.parquet`` is missing."""
     results = Path(results_dir)
     if not results.is_dir():
         raise RunLookupError(f"results directory {results} does not exist")
@@ -281,15 +288,17 @@ def build_report(results_dir: str | os.PathLike, out: str | os.PathLike | None =
     page = Path(out) if out is not None else results / "report.html"
     page.parent.mkdir(parents=True, exist_ok=True)
     assets = page.with_name(f"{page.stem}_files")
-    links = _collect_videos(results, rows, assets, videos, video_format)
+    links = _collect_videos(results, rows, assets, videos, video_format or default_format(), progress)
 
     parts = [f"<h1>INTERACT benchmark report</h1><p class=\"note\">{_esc(results)} · "
              f"{len(rows)} runs · {sum(r['status'] != OK for r in rows)} failed · written "
              f"{datetime.now(timezone.utc):%Y-%m-%d %H:%M} UTC</p>"]
+    if links:
+        parts.append(f'<p class="note">The videos are files beside this page, in <code>{_esc(assets.name)}/</code>: '
+                     "move or copy the page together with that folder (plots are embedded in the page).</p>")
     parts.append("<h2>Summary</h2><p class=\"note\">Means over the scenarios; a failed scenario scores 0 and its "
-                 "terms are left out of the term means. At-fault: no at-fault collisions; TTC: time to collision "
-                 "within bound; DAC: drivable-area compliance; Direction: driving-direction compliance; Progress: "
-                 "progress along the expert route; Lane change: interPlan's lane changes to goal.</p>")
+                 f"terms are left out of the term means. {_esc(TERM_LEGEND)} Hover a header for the results "
+                 "column's full name.</p>")
     parts.append(_summary_table(summary, None))
     for group in ("suite", "density", "behaviour"):
         parts.append(f"<h3>Per {group}</h3>" + _summary_table(summary, group))
@@ -327,15 +336,17 @@ def build_report(results_dir: str | os.PathLike, out: str | os.PathLike | None =
     return page
 
 
-def write_demo_outputs(results_dir: str | os.PathLike) -> tuple[Path, Path | None]:
-    """What ``interact demo`` ends with: the MP4 of INTERACT's best-scoring scenario (its first, among equals) at
-    ``interact render``'s default place, then the report (``build_report``). Returns (page, video or None when
-    INTERACT has no finished run)."""
+def write_demo_outputs(results_dir: str | os.PathLike, progress: bool = False) -> tuple[Path, Path | None]:
+    """What ``interact demo`` ends with: the video (``default_format()``) of INTERACT's best-scoring scenario (its
+    first, among equals) at ``interact render``'s default place, then the report (``build_report``), with progress
+    bars on stderr when ``progress``. Returns (page, video or None when INTERACT has no finished run)."""
     results = Path(results_dir)
     rows = [r for r in read_results(results / "results.parquet") if r["status"] == OK and r["planner"] == "interact"]
     video = None
     if rows:
         best = max(rows, key=lambda r: r["score"])  # max keeps the first of equals
-        video = video_path(results, "interact", best["scenario_id"], "mp4")
-        write_video(RunLog.load(results / "logs" / "interact" / best["scenario_id"]), video, "mp4")
-    return build_report(results), video
+        fmt = default_format()
+        video = video_path(results, "interact", best["scenario_id"], fmt)
+        write_video(RunLog.load(results / "logs" / "interact" / best["scenario_id"]), video, fmt,
+                    score=best["score"], progress=progress)
+    return build_report(results, progress=progress), video

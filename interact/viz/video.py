@@ -304,9 +304,14 @@ def write_video(log: RunLog, path: str | os.PathLike, fmt: str | None = None, co
     path.parent.mkdir(parents=True, exist_ok=True)
     with tqdm(total=len(frames.steps), desc=f"video {path.name}", unit="frame", disable=not progress,
               leave=False) as bar:
-        images = (bar.update(1) or image for image in frames.frames())
-        return _write_mp4(images, frames.config.fps, path) if fmt == "mp4" else \
-            _write_gif(images, frames.config.fps, path)
+
+        def counted() -> Iterator[np.ndarray]:
+            for image in frames.frames():
+                bar.update(1)
+                yield image
+
+        return _write_mp4(counted(), frames.config.fps, path) if fmt == "mp4" else \
+            _write_gif(counted(), frames.config.fps, path)
 
 
 def _write_mp4(images: Iterator[np.ndarray], fps: float, path: Path) -> int:
