@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 
 from interact import __version__
-from interact.viz.names import TERM_LEGEND, term_header
+from interact.viz.names import term_header, term_legend
 
 _SHARED_AV2 = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2"
 """The project's recorded Argoverse 2 scenes (../shared/data/av2 beside the repository), where present."""
@@ -190,7 +190,9 @@ def _cmd_plan(args) -> int:
     else:
         print(f"scene {args.scene}")
         print(summary(result, scene, planner.name, first.timings_ms))
-    return 0
+    from interact.cli_errors import plan_exit_code
+
+    return plan_exit_code(result.fell_back, result.error, args.strict)
 
 
 def _prepare_kernels() -> None:
@@ -214,7 +216,8 @@ def _cmd_demo(args) -> int:
     print("INTERACT and PDM-Closed in closed loop on SUMO: six lane-change scenarios (the ego's lane ends; "
           "its goal lane is one or two lanes away), 20 s each, reactive traffic.", flush=True)
     _prepare_kernels()
-    summary = run_benchmark(["demo"], ["interact", "pdm-closed"], args.out, predictor="cv", workers=args.workers)
+    summary = run_benchmark(["demo"], ["interact", "pdm-closed"], args.out, predictor="cv", workers=args.workers,
+                            overwrite=True)  # the demo's folder is its own: a re-run replaces it
     _print_summary(summary, args.out)
     from interact.viz.report import write_demo_outputs
 
@@ -339,7 +342,7 @@ def _cmd_bench(args) -> int:
     try:
         summary = run_benchmark(args.suite.split(","), planners, args.out, predictor=args.predictor,
                                 workers=args.workers, limit=args.limit, resume=args.resume, timeout=args.timeout,
-                                ray_address=args.ray, mode=args.mode)
+                                ray_address=args.ray, mode=args.mode, overwrite=args.overwrite)
     except ValueError as exc:  # a bad request (suite, workers, timeout, Ray missing): nothing was run
         return _usage_error(str(exc))
     _print_summary(summary, args.out)
@@ -348,7 +351,9 @@ def _cmd_bench(args) -> int:
         # A row kept from the earlier results is the same row; a re-run one differs at least in its timings.
         kept = sum(earlier.get((r["scenario_id"], r["planner"])) == r for r in rows)
         print(f"--resume: {kept} finished runs kept, {len(rows) - kept} run now ({len(rows)} in all)")
-    return 0
+    from interact.cli_errors import bench_exit_code
+
+    return bench_exit_code(summary)
 
 
 def _cmd_compare(args) -> int:
@@ -495,7 +500,7 @@ def _print_summary(summary: dict, out: str) -> None:
         for suite, sub in doc["by_suite"].items():
             print(f"  {suite:<10} {sub['scenarios']:>4} {sub['failed']:>6} {sub['score']:6.3f}")
     if terms:
-        print(_wrapped("Columns: means over the runs of each planner (indented rows: per suite). " + TERM_LEGEND))
+        print(_wrapped(f"Columns: means over each planner's runs (indented rows: per suite). {term_legend(terms)}"))
     for failure in summary["failures"]:
         print(f"FAILED {failure['planner']} on {failure['scenario_id']}: {failure['error'].strip().splitlines()[-1]}")
     if summary.get("worker_peak_rss_mb") is not None:
@@ -552,6 +557,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="`interact COMMAND --help` describes each command's options.")
     parser.add_argument("--version", action=_VersionAction, help="print the versions of interact, SUMO, numba and "
                         "torch, then exit")
+    parser.add_argument("--debug", action="store_true", help="show the traceback of an error (anywhere on the line)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def command(name: str, help: str, description: str | None = None) -> argparse.ArgumentParser:
@@ -570,6 +576,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON (trajectory, scores, timings, config) instead "
                    "of the summary")
     p.add_argument("--png", default=None, metavar="FILE", help="also draw a bird's-eye view of the cycle to this PNG")
+    p.add_argument("--strict", action="store_true", help="exit 3 when the plan is the planner's fallback (a "
+                   "controlled stop); without it a warning line says so")
     p.set_defaults(func=_cmd_plan)
 
     p = command("demo", "INTERACT vs PDM-Closed in closed loop on six SUMO lane-change scenarios, with a report and "
@@ -637,6 +645,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="keep the finished runs in --out and run the rest; says "
                    "how many were kept")
     p.add_argument("--out", default="out/bench", help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in --out "
+                   "(without it, or --resume, such an --out is refused)")
     p.set_defaults(func=_cmd_bench)
 
     p = command("compare", "paired per-scenario score difference of a planner and a baseline, with a 95 %% "
@@ -737,7 +747,14 @@ def _missing_extra(exc: ModuleNotFoundError) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from interact.cli_errors import check_arguments, guarded, take_debug  # the error boundary (exit codes)
+
+    argv, debug = take_debug(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    return guarded(lambda: check_arguments(args) or _run(args), argv, debug)
+
+
+def _run(args) -> int:
     try:
         return args.func(args)
     except ModuleNotFoundError as exc:

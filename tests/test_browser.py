@@ -40,6 +40,8 @@ window.addEventListener('load', function () {
     var p = window.__probe;
     p.tables = document.querySelectorAll('table').length;
     p.summary_rows = document.querySelector('table').tBodies[0].rows.length;
+    p.page_width = document.documentElement.scrollWidth;
+    p.window_width = window.innerWidth;
     p.images = Array.prototype.map.call(document.images, function (i) { return [i.complete, i.naturalWidth]; });
     p.video = video ? {duration: video.duration, width: video.videoWidth, error: video.error && video.error.code}
                     : null;
@@ -90,7 +92,8 @@ def test_report_renders_in_chromium(report, tmp_path):
     binary = _chromium()
     probe_page = report.with_name("probe.html")  # beside the report, so its relative video links resolve
     probe_page.write_text(report.read_text().replace("<head>", "<head>" + PROBE, 1))
-    dom = _run(binary, ["--enable-logging=stderr", "--v=0", "--virtual-time-budget=15000", "--dump-dom",
+    dom = _run(binary, ["--enable-logging=stderr", "--v=0", "--virtual-time-budget=15000", "--window-size=1280,900",
+                        "--dump-dom",
                         probe_page.as_uri()], tmp_path)
     match = re.search(r'<pre id="probe">(.*?)</pre>', dom.stdout, re.S)
     assert match, f"the probe never reported; chromium stderr:\n{dom.stderr[-2000:]}"
@@ -100,9 +103,11 @@ def test_report_renders_in_chromium(report, tmp_path):
     assert len(probe["images"]) >= 2 and all(done and width > 100 for done, width in probe["images"])
     video = probe["video"]
     assert video["error"] is None and video["width"] == 960
-    assert video["duration"] == pytest.approx(2.1, abs=0.15)  # 21 steps at 10 fps
+    assert video["duration"] == pytest.approx(4.1, abs=0.15)  # 21 steps at 10 fps, the last held 2 s
     # The page's own script wrote the duration under the player.
-    assert re.search(r'id="video-0-duration" data-duration="[0-9.]+">duration 2\.\d s<', dom.stdout)
+    assert re.search(r'id="video-0-duration" data-duration="[0-9.]+">duration 4\.\d s<', dom.stdout)
+    # It fits a laptop window: wide tables scroll inside their own box, the page does not.
+    assert probe["page_width"] <= probe["window_width"] == 1280
     console = [line for line in dom.stderr.splitlines() if "CONSOLE" in line]
     assert console == [], console
 

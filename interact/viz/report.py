@@ -32,7 +32,7 @@ from matplotlib.figure import Figure
 from interact.bench.runner import OK, read_results, summarize
 from interact.sim.log import RunLog
 from interact.viz.draw import anchor_colours
-from interact.viz.names import TERM_LEGEND, term_header
+from interact.viz.names import term_header, term_legend
 from interact.viz.runs import RunLookupError, video_path
 from interact.viz.video import FORMATS, VideoConfig, default_format, write_video
 
@@ -55,7 +55,8 @@ td.l,th.l{text-align:left}td.l:first-child{white-space:nowrap}tr.failed td{backg
 pre{background:#f7f7f7;border:1px solid #ddd;padding:8px;font-size:12px;overflow-x:auto}
 img.plot{max-width:100%;border:1px solid #eee}.note{color:#555;font-size:13px}
 video{max-width:100%;border:1px solid #ccc}
-div.wide{overflow:auto;max-width:100%;max-height:75vh;border:1px solid #e4e4e4}div.wide table{margin:0}
+div.wide{display:inline-block;overflow:auto;max-width:100%;max-height:75vh;border:1px solid #e4e4e4;
+margin:8px 0}div.wide table{margin:0}td.l,th{white-space:nowrap}
 div.wide thead th{position:sticky;top:0;z-index:1}
 """
 _SCRIPT = """
@@ -296,9 +297,10 @@ def build_report(results_dir: str | os.PathLike, out: str | os.PathLike | None =
     if links:
         parts.append(f'<p class="note">The videos are files beside this page, in <code>{_esc(assets.name)}/</code>: '
                      "move or copy the page together with that folder (plots are embedded in the page).</p>")
+    legend = _esc(term_legend([col for _, col in COLUMNS]))
     parts.append("<h2>Summary</h2><p class=\"note\">Means over the scenarios; a failed scenario scores 0 and its "
-                 f"terms are left out of the term means. {_esc(TERM_LEGEND)} Hover a header for the results "
-                 "column's full name.</p>")
+                 f"terms are left out of the term means. {legend} Hover a header for the results column's full "
+                 "name.</p>")
     parts.append(_summary_table(summary, None))
     for group in ("suite", "density", "behaviour"):
         parts.append(f"<h3>Per {group}</h3>" + _summary_table(summary, group))

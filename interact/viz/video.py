@@ -3,8 +3,9 @@
 A frame has two parts. The map view shows the road, the agents' boxes at that step (with id, heading and a 1 s
 velocity arrow), the ego, the path it drove so far, the plan the planner returned at that step
 (``RunLog.plan_xy``: rear-axle path, 4 s, a dot per second), the goal and a scale bar; from the step of a
-collision on, a red cross where it happened. The strip below it holds the caption (scenario, planner, time, ego
-speed) and the complete key, so nothing covers the road. The last frames (held ``VideoConfig.hold_s``) add the
+collision on, a red cross where it happened. The strip above it holds the caption (scenario, planner, time, ego
+speed) and the complete key, so nothing covers the road (and a browser's player controls, at the bottom, cover
+neither). The last frames (held ``VideoConfig.hold_s``) add the
 outcome: goal reached or not, the end reason, collisions and, where known, the run's score.
 
 The camera is framed on the action: it looks ahead of the ego in the world frame (no rotation, so the map's x / y
@@ -46,7 +47,7 @@ from interact.viz.draw import (
 
 FORMATS = ("gif", "mp4")
 COLLISION_COLOUR = "#c00000"
-_STRIP_PX = 84  # the caption-and-key strip below the map [px at 100 dpi]
+_STRIP_PX = 84  # the caption-and-key strip above the map [px at 100 dpi]
 _PAD_M = 3.0  # road margin above and below the road band [m]
 _MIN_VIEW_M = 40.0
 _BEHIND_M = 12.0  # road shown behind the ego box centre [m]
@@ -61,7 +62,7 @@ def default_format() -> str:
 @dataclass(frozen=True)
 class VideoConfig:
     """Frame width ``width_px`` and at most ``height_px`` high (even, for H.264's 4:2:0; a strip of caption and key
-    takes the bottom 84 px, the map's height is what the road band needs), at most ``view_m`` [m] of road across the
+    takes the top 84 px, the map's height is what the road band needs), at most ``view_m`` [m] of road across the
     frame (less where the plans need less),
     every ``stride``-th logged step, at ``fps`` frames per second (10 with stride 1 = real time, the logs being at
     10 Hz), the last frame held ``hold_s`` [s] with the run's outcome."""
@@ -182,7 +183,7 @@ class RunFrames:
         self.fig = Figure(figsize=(cfg.width_px / self._DPI, self.height_px / self._DPI), dpi=self._DPI)
         FigureCanvasAgg(self.fig)
         strip = _STRIP_PX / self.height_px
-        self.ax = self.fig.add_axes((0.0, strip, 1.0, 1.0 - strip))
+        self.ax = self.fig.add_axes((0.0, 0.0, 1.0, 1.0 - strip))
         self.ax.set_xticks([])
         self.ax.set_yticks([])
         self.ax.set_aspect("auto")  # the limits below keep 1 m = 1 m: the view has the map area's aspect
@@ -207,7 +208,7 @@ class RunFrames:
                    Line2D([], [], linestyle="none", marker="X", markersize=8, color=COLLISION_COLOUR,
                           markeredgecolor="white", label="collision"),
                    *agent_key(np.unique(log.agents.types))]
-        self.fig.legend(handles=handles, loc="lower right", bbox_to_anchor=(1.0, 0.0), ncol=4, fontsize=7,
+        self.fig.legend(handles=handles, loc="upper right", bbox_to_anchor=(1.0, 1.0), ncol=4, fontsize=7,
                         frameon=False, handlelength=2.2, columnspacing=1.2, borderaxespad=0.4)
 
     @property
@@ -270,7 +271,7 @@ class RunFrames:
         moving += draw_scale_bar(ax, lo, hi)
         caption = (f"{self.title}\nt = {t * log.dt:5.1f} s   ego {state[StateIndex.SPEED]:4.1f} m/s   "
                    f"step {t}/{log.num_steps - 1}")
-        moving.append(self.fig.text(0.008, 0.5 * _STRIP_PX / self.height_px, caption, ha="left",
+        moving.append(self.fig.text(0.008, 1.0 - 0.5 * _STRIP_PX / self.height_px, caption, ha="left",
                                     va="center", fontsize=9, family="monospace"))
         outcome = self.outcome_text(t)
         if outcome is not None:
