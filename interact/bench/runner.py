@@ -33,7 +33,9 @@ the peak resident memory of the process that ran it (``worker_peak_rss_mb``).
 
 from __future__ import annotations
 
+import fcntl
 import json
+import math
 import multiprocessing
 import multiprocessing.connection as mp_connection
 import os
@@ -42,10 +44,12 @@ import resource
 import shutil
 import signal
 import tempfile
+import threading
 import time
 import traceback
+import uuid
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass, is_dataclass
+from dataclasses import asdict, dataclass, is_dataclass, replace
 from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
@@ -53,6 +57,7 @@ from typing import Any
 import numpy as np
 
 from interact import __version__
+from interact.core.errors import OutputPathError
 from interact.planning.registry import SUMO_DRIVER, make_planner
 from interact.planning.result import Planner, PlanResult
 from interact.sim.behaviours import BEHAVIOUR_CODES
@@ -99,6 +104,9 @@ class Task:
     mode: str = REACTIVE
     recording: str | None = None
     """The CommonRoad file / AV2 folder of a recorded suite's scenario; None for the SUMO suites."""
+    scratch: str | None = None
+    """This benchmark run's own folder for scenario builds (``run_benchmark``: ``out_dir/tmp/<run id>``); None:
+    ``out_dir/tmp``."""
 
     @property
     def key(self) -> tuple[str, str]:
@@ -191,7 +199,7 @@ def run_task(task: Task) -> dict[str, Any]:
             log, lane_changes, obstacles, kind = _replay_log(task, planner), False, (), ""
         else:
             spec = _spec(task.suite, task.scenario_id)
-            tmp_root = Path(task.out_dir) / "tmp"
+            tmp_root = Path(task.scratch) if task.scratch is not None else Path(task.out_dir) / "tmp"
             tmp_root.mkdir(parents=True, exist_ok=True)
             with tempfile.TemporaryDirectory(dir=tmp_root) as tmp:
                 run = make_run(spec, tmp)
@@ -226,10 +234,21 @@ def _atomic_write(path: Path, write: Callable[[Path], None]) -> None:
     os.close(fd)
     try:
         write(Path(tmp))
+        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp creates 0600; results are meant to be shared like any new file
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def _current_umask() -> int:
+    mask = os.umask(0o022)  # the only way to read it (before Python 3.13): set, then restore at once
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+"""The process's umask, read once at import (reading it sets it for a moment)."""
 
 
 def _write_json(path: Path, doc: Any) -> None:
@@ -392,6 +411,20 @@ class _Running:
     deadline: float
 
 
+def _start_ignoring_interrupts(process: multiprocessing.process.BaseProcess) -> None:
+    """Start ``process`` with SIGINT ignored (inherited through the spawn's exec): Ctrl-C reaches the whole
+    foreground process group, and the benchmark process alone handles it (it kills its workers and saves what
+    finished), instead of every worker printing a KeyboardInterrupt traceback."""
+    if threading.current_thread() is not threading.main_thread():  # signal handlers are the main thread's only
+        process.start()
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        process.start()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def _run_pool(tasks: list[Task], workers: int, done: Callable[[dict[str, Any]], None],
               timeout: float = DEFAULT_TIMEOUT_S) -> None:
     """Run each task in a fresh worker process, at most ``workers`` at a time; ``done(row)`` for each as it ends.
@@ -428,7 +461,7 @@ def _run_pool(tasks: list[Task], workers: int, done: Callable[[dict[str, Any]], 
                 task = queue.pop(0)
                 conn, child_conn = ctx.Pipe(duplex=False)
                 process = ctx.Process(target=_worker, args=(task, child_conn), name=f"bench {task.scenario_id}")
-                process.start()
+                _start_ignoring_interrupts(process)
                 child_conn.close()  # the worker holds the sending end: EOF here once it is gone
                 running.append(_Running(task, process, conn, time.monotonic() + timeout))
             waiting = [r.conn for r in running if r.task.key not in closed] + [r.process.sentinel for r in running]
@@ -494,10 +527,75 @@ def _tasks(suites: list[str], planners: list[str], predictor: str, out_dir: Path
     return list(tasks.values())
 
 
+BENCH_OUTPUTS = ("results.parquet", "summary.json", "config.json", "logs", "tmp", "videos", "report.html",
+                 "report_files")
+"""What a benchmark (and the report / videos made from it) writes into its output folder: an earlier run's, when
+present, are refused without ``resume`` and removed first with ``overwrite``."""
+LOCK_FILE = ".interact-bench.lock"
+"""The output folder's lock (``fcntl.flock``, held while a benchmark runs; the kernel releases it when the process
+ends, even by ``kill -9``); the file holds the holder's pid and start time."""
+
+
+def _lock_output(out: Path) -> Any:
+    """Take ``out``'s lock (``LOCK_FILE``) or raise ``OutputPathError`` naming the run that holds it. Returns the
+    open lock file: the lock lasts until it is closed (or the process ends)."""
+    path = out / LOCK_FILE
+    try:
+        fh = open(path, "a+")  # noqa: SIM115 - held open for the whole run
+    except OSError as exc:
+        raise OutputPathError(out, f"cannot be written ({exc.strerror or exc})") from None
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        fh.seek(0)
+        holder = fh.read().strip() or "another process"
+        fh.close()
+        raise OutputPathError(out, f"is in use by another interact bench run ({holder}); wait for it or choose "
+                                   "another --out") from None
+    fh.seek(0)
+    fh.truncate()
+    fh.write(f"pid {os.getpid()} on {platform.node()}, started {time.strftime('%Y-%m-%d %H:%M:%S')}\n")
+    fh.flush()
+    return fh
+
+
+def _prepare_output(out: Path, resume: bool, overwrite: bool) -> tuple[bool, Any]:
+    """Create and lock ``out``; refuse an earlier run's outputs unless ``resume`` (kept) or ``overwrite`` (removed).
+    Returns whether ``out`` was created and the lock file."""
+    if out.exists() and not out.is_dir():
+        raise OutputPathError(out, "is a file, not a folder")
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(out, f"cannot be created ({exc.strerror or exc})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise OutputPathError(out, "is not writable")
+    lock = _lock_output(out)
+    try:
+        earlier = [name for name in BENCH_OUTPUTS if name != "tmp" and (out / name).exists()]
+        if earlier and not resume:
+            if not overwrite:
+                raise OutputPathError(out, f"holds an earlier benchmark's results ({', '.join(earlier)}): pass "
+                                           "--resume to continue it or --overwrite to replace it")
+            for name in BENCH_OUTPUTS:
+                target = out / name
+                if target.is_dir():
+                    shutil.rmtree(target)
+                elif target.exists():
+                    target.unlink()
+        # Scratch folders left by a run that was killed: nobody else can be using them while we hold the lock.
+        shutil.rmtree(out / "tmp", ignore_errors=True)
+    except BaseException:
+        lock.close()
+        raise
+    return created, lock
+
+
 def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.PathLike, predictor: str = "cv",
                   workers: int | None = None, limit: int | None = None, resume: bool = False, progress: bool = True,
                   factory: PlannerFactory = make_planner, timeout: float = DEFAULT_TIMEOUT_S,
-                  ray_address: str | None = None, mode: str = REACTIVE) -> dict[str, Any]:
+                  ray_address: str | None = None, mode: str = REACTIVE, overwrite: bool = False) -> dict[str, Any]:
     """Run every scenario of ``suites`` (the first ``limit`` of each) with every planner; write the outputs to
     ``out_dir`` (module docstring) and return the summary.
 
@@ -512,23 +610,33 @@ def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.Path
     ``mode`` (``MODES``): reactive SUMO agents or non-reactive ones that replay the expert run; suites ``KIND:DIR``
     (``recorded_scenarios``) are recorded traffic, always replayed. Each row and ``config.json`` record the mode.
 
-    Bad arguments (an unknown suite or planner, ``workers`` < 0, ``timeout`` <= 0, Ray not installed) raise
-    ``ValueError`` before anything is written; a benchmark that fails before its first row leaves no ``out_dir``
-    it created, and none leaves its scenario builds (``out_dir/tmp``) behind.
+    The output folder is locked for the run (``LOCK_FILE``): a second benchmark into it is refused with
+    ``OutputPathError``. A folder holding an earlier run's outputs (``BENCH_OUTPUTS``) is refused too, unless
+    ``resume`` continues it or ``overwrite`` removes them first. Scenario builds go to this run's own scratch
+    folder (``out_dir/tmp/<run id>``), removed at its end. Result files get the usual permissions (0666 less the
+    umask).
+
+    Bad arguments (an unknown suite or planner, ``workers`` < 0, ``timeout`` not finite and > 0, ``limit`` < 1, Ray
+    not installed) raise ``ValueError`` before anything is written, an unusable ``out_dir`` ``OutputPathError``; a
+    benchmark that fails before its first row leaves no ``out_dir`` it created, and none leaves its scenario builds
+    behind.
     """
     from tqdm import tqdm
 
     out = Path(out_dir)
     workers = (os.cpu_count() or 1) if workers is None else workers
-    if workers < 0 or not timeout > 0:
-        raise ValueError(f"workers ({workers}) must be >= 0 and timeout ({timeout} s) > 0")
+    if workers < 0 or not (timeout > 0 and math.isfinite(timeout)):
+        raise ValueError(f"workers ({workers}) must be >= 0 and timeout ({timeout} s) finite and > 0")
+    if limit is not None and limit < 1:  # a negative limit sliced from the end: -1 ran 2 of 3 scenarios
+        raise ValueError(f"limit ({limit}) must be >= 1 (or None: every scenario)")
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
     if ray_address is not None:
         from interact.bench.ray_runner import import_ray, run_ray
 
         import_ray()  # fails early, with the install hint, if Ray is missing
-    tasks = _tasks(suites, planners, predictor, out, limit, factory, mode)
+    scratch = out / "tmp" / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tasks = [replace(t, scratch=str(scratch)) for t in _tasks(suites, planners, predictor, out, limit, factory, mode)]
     # Resolving the planners' configs builds each planner once: an unknown name fails here, before any output.
     config = make_config(suites, planners, predictor, tasks, workers, limit, factory, mode)
     config["executor"] = {"kind": "sequential" if workers == 0 and ray_address is None else
@@ -536,43 +644,51 @@ def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.Path
                           "ray_address": ray_address, "timeout_s": timeout}
     order = {t.key: i for i, t in enumerate(tasks)}
     results_path = out / "results.parquet"
-    created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
-
-    rows: dict[tuple[str, str], dict[str, Any]] = {}
-    if resume and results_path.exists():
-        modes = {t.key: _identity(t)["mode"] for t in tasks}  # a row of the other mode is not finished work
-        rows = {(r["scenario_id"], r["planner"]): r for r in read_results(results_path)
-                if r["status"] == OK and r.get("mode", REACTIVE) == modes.get((r["scenario_id"], r["planner"]))}
-    todo = [t for t in tasks if t.key not in rows]
-    bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), disable=not progress, desc="bench", unit="run")
-
-    def done(row: dict[str, Any]) -> None:
-        rows[(row["scenario_id"], row["planner"])] = row
-        ordered = sorted(rows.values(), key=lambda r: order[(r["scenario_id"], r["planner"])])
-        write_results(results_path, ordered)
-        _write_json(out / "summary.json", summarize(ordered))
-        bar.update(1)
+    created, lock = _prepare_output(out, resume, overwrite)
 
     try:
-        _write_json(out / "config.json", config)
-        if ray_address is not None:
-            if todo:
-                run_ray(todo, max(workers, 1), done, timeout, ray_address)
-        elif workers == 0:
-            for task in todo:
-                done(run_measured(task))
-        elif todo:
-            _run_pool(todo, workers, done, timeout)
-    except BaseException:
-        if created and not results_path.exists():
-            shutil.rmtree(out, ignore_errors=True)
-        raise
+        rows: dict[tuple[str, str], dict[str, Any]] = {}
+        if resume and results_path.exists():
+            modes = {t.key: _identity(t)["mode"] for t in tasks}  # a row of the other mode is not finished work
+            rows = {(r["scenario_id"], r["planner"]): r for r in read_results(results_path)
+                    if r["status"] == OK and r.get("mode", REACTIVE) == modes.get((r["scenario_id"], r["planner"]))}
+        todo = [t for t in tasks if t.key not in rows]
+        bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), disable=not progress, desc="bench", unit="run")
+
+        def done(row: dict[str, Any]) -> None:
+            rows[(row["scenario_id"], row["planner"])] = row
+            ordered = sorted(rows.values(), key=lambda r: order[(r["scenario_id"], r["planner"])])
+            write_results(results_path, ordered)
+            _write_json(out / "summary.json", summarize(ordered))
+            bar.update(1)
+
+        try:
+            _write_json(out / "config.json", config)
+            if ray_address is not None:
+                if todo:
+                    run_ray(todo, max(workers, 1), done, timeout, ray_address)
+            elif workers == 0:
+                for task in todo:
+                    done(run_measured(task))
+            elif todo:
+                _run_pool(todo, workers, done, timeout)
+        except BaseException:
+            if created and not results_path.exists():
+                lock.close()
+                shutil.rmtree(out, ignore_errors=True)
+            raise
+        finally:
+            bar.close()
+            # This run's scenario builds only (workers that were killed leave theirs behind); the folder above it
+            # goes when empty.
+            shutil.rmtree(scratch, ignore_errors=True)
+            try:
+                (out / "tmp").rmdir()
+            except OSError:
+                pass
+        ordered = sorted(rows.values(), key=lambda r: order[(r["scenario_id"], r["planner"])])
+        summary = summarize(ordered) if ordered else {"suite_version": SUITE_VERSION, "planners": {}, "failures": []}
+        _write_json(out / "summary.json", summary)
+        return summary
     finally:
-        bar.close()
-        # Workers that were killed (timeout, a crash) leave their scenario builds behind.
-        shutil.rmtree(out / "tmp", ignore_errors=True)
-    ordered = sorted(rows.values(), key=lambda r: order[(r["scenario_id"], r["planner"])])
-    summary = summarize(ordered) if ordered else {"suite_version": SUITE_VERSION, "planners": {}, "failures": []}
-    _write_json(out / "summary.json", summary)
-    return summary
+        lock.close()
