@@ -50,9 +50,6 @@ def _print_error(message: str) -> None:
 # a command, or left at None (its default: "all", "auto"), is not checked.
 _ARGUMENT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
     "repeat": (lambda v: v >= 1, "must be >= 1"),
-    "timeout": (lambda v: math.isfinite(v) and v > 0, "must be a finite number of seconds > 0"),
-    "limit": (lambda v: v >= 1, "must be >= 1"),
-    "workers": (lambda v: v >= 0, "must be >= 0"),
     "stride": (lambda v: v >= 1, "must be >= 1"),
     "agents": (lambda v: v >= 1, "must be >= 1"),
     "vehicles": (lambda v: v >= 1, "must be >= 1"),
@@ -70,7 +67,8 @@ _ARGUMENT_RULES: dict[str, tuple[Callable[[float], bool], str]] = {
 
 def check_arguments(args) -> None:
     """Raise ``UsageError`` for the first numeric option outside its range (``_ARGUMENT_RULES``): e.g.
-    ``latency --repeat 0`` (no runs to take a median of), ``bench --timeout inf``, ``bench --limit -1``."""
+    ``render --stride 0``. ``bench``'s ``--timeout``, ``--limit`` and ``--workers`` are checked by
+    ``run_benchmark`` itself (its ``ValueError`` is the same one line, exit 2)."""
     for name, (ok, requirement) in _ARGUMENT_RULES.items():
         value = getattr(args, name, None)
         if isinstance(value, (int, float)) and not isinstance(value, bool) and not ok(value):
