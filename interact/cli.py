@@ -271,12 +271,24 @@ def _cmd_render(args) -> int:
         out = Path(args.output) if args.output else (
             path.parent / f"video.{fmt}" if path.parent == Path(args.run_dir) else
             video_path(args.run_dir, planner, path.parent.name, fmt))
-        frames = write_video(log, out, fmt, VideoConfig(stride=args.stride), progress=True)
+        frames = write_video(log, out, fmt, VideoConfig(stride=args.stride), score=_run_score(args.run_dir, planner,
+                             log.scenario_id), progress=True)
     except (RunLookupError, InvalidRunLogError) as exc:
         return _usage_error(str(exc))
     plans = "" if log.plan_xy is not None else " (a version-1 log: no plans recorded)"
     print(f"wrote {out}: {frames} frames of {log.scenario_id} driven by {planner}{plans}")
     return 0
+
+
+def _run_score(run_dir: str, planner: str, scenario_id: str) -> float | None:
+    """The score of that run in ``run_dir/results.parquet``, for the video's outcome (None where there is none)."""
+    results = Path(run_dir) / "results.parquet"
+    if not results.is_file():
+        return None
+    from interact.bench.runner import read_results
+
+    return next((r["score"] for r in read_results(results) if (r["planner"], r["scenario_id"]) ==
+                 (planner, scenario_id)), None)
 
 
 def _cmd_report(args) -> int:

@@ -301,6 +301,8 @@ def write_video(log: RunLog, path: str | os.PathLike, fmt: str | None = None, co
     fmt = (fmt or path.suffix.lstrip(".")).lower()
     if fmt not in FORMATS:
         raise ValueError(f"unknown video format {fmt!r} (known: {', '.join(FORMATS)})")
+    if fmt == "mp4" and default_format() != "mp4":  # before any frame is drawn: name the extra that is missing
+        raise ModuleNotFoundError("No module named 'imageio_ffmpeg'", name="imageio_ffmpeg")
     frames = RunFrames(log, config, title, score)
     path.parent.mkdir(parents=True, exist_ok=True)
     with tqdm(total=len(frames.steps), desc=f"video {path.name}", unit="frame", disable=not progress,
