@@ -134,8 +134,8 @@ def render_plan(
 def _view_bounds(scene: Scene, result: PlanResult | None, ego_c: np.ndarray, radius: float
                  ) -> tuple[np.ndarray, np.ndarray]:
     """The view [lo, hi] (2,) [m]: the ego, its plans and the agents within ``_CONTEXT_M`` of either, inside the
-    ``radius`` window around the ego, padded, its longer side grown to ``_MIN_VIEW_M`` and its shorter to half
-    that."""
+    ``radius`` window around the ego, padded, its longer side grown to ``_MIN_VIEW_M`` and its shorter to half that
+    or, where the road reaches further, up to 3/4 of the longer."""
     win_lo, win_hi = ego_c - radius, ego_c + radius
     plans = [] if result is None else [result.trajectory.poses[:, :2]] + [
         states[..., :2].reshape(-1, 2) for states in (result.anchors, result.refined)]
@@ -146,8 +146,14 @@ def _view_bounds(scene: Scene, result: PlanResult | None, ego_c: np.ndarray, rad
     pts = np.concatenate([focus, agents[near]])
     pts = pts[np.all((pts >= win_lo) & (pts <= win_hi), axis=1)]
     lo, hi = pts.min(axis=0) - _PAD_M, pts.max(axis=0) + _PAD_M
-    # The longer side at least _MIN_VIEW_M, the shorter half of it: a road strip stays a strip.
-    least = np.where(hi - lo >= (hi - lo).max(), _MIN_VIEW_M, _MIN_VIEW_M / 2)
+    # The longer side at least _MIN_VIEW_M; the shorter at least half that, and up to 3/4 of the longer where there
+    # is road to show: a road strip stays a strip, a junction is not cut to a sliver.
+    road = np.concatenate([poly for poly in scene.map.drivable_polygons]) if scene.map.drivable_polygons else pts
+    road = np.clip(road, win_lo, win_hi)
+    road_span = road.max(axis=0) - road.min(axis=0)
+    longer = max(float((hi - lo).max()), _MIN_VIEW_M)
+    short = np.minimum(0.75 * longer, road_span)
+    least = np.where(hi - lo >= (hi - lo).max(), _MIN_VIEW_M, np.maximum(_MIN_VIEW_M / 2, short))
     grow = np.maximum(least - (hi - lo), 0.0) / 2
     return lo - grow, hi + grow
 
@@ -262,11 +268,13 @@ class _LabelPlacer:
         self.ax = ax
         self.taken: list[np.ndarray] = []  # (4,) x0, y0, x1, y1 [px]
 
+    _MARGIN_PX = 5.0  # clearance around a blocked box: text touching a box's border reads as on it
+
     def block(self, corners: np.ndarray) -> None:
         """Block the boxes ``corners`` (N, 4, 2) [m]."""
         for box in corners:
             px = self.ax.transData.transform(box)
-            self.taken.append(np.concatenate([px.min(axis=0), px.max(axis=0)]))
+            self.taken.append(np.concatenate([px.min(axis=0) - self._MARGIN_PX, px.max(axis=0) + self._MARGIN_PX]))
 
     def place_text(self, xy: np.ndarray, text: str, size_pt: float, around: np.ndarray | None = None) -> np.ndarray:
         """The centre [m] (2,) for ``text`` at ``size_pt`` next to ``xy`` (or next to the box ``around`` (4, 2) [m]),
