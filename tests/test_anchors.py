@@ -58,10 +58,26 @@ def test_candidate_paths_cover_lanes_and_merges(reference):
     lanes = {p[0] for p in paths}
     # Ego on the right lane (ends ahead): own lane and its left neighbour (= the route lane).
     assert len(lanes) == 2
-    assert len(paths) == 2 * len(AnchorConfig().join_times)
+    assert len(paths) == 2 * len(AnchorConfig().join_times) + len(AnchorConfig().join_delays)  # delays: neighbour
     for _, _, xy, s, _ in paths:
         np.testing.assert_allclose(xy[0], [reference.ego.x, reference.ego.y])
         assert np.all(np.diff(s) > 0)
+
+
+def test_delayed_joins_keep_the_lane_first_then_reach_the_neighbour(reference):
+    config = AnchorConfig(join_delays=(2.0,))
+    paths = candidate_paths(reference, config)
+    assert len(paths) == len(candidate_paths(reference, AnchorConfig(join_delays=()))) + 1  # one neighbour, one delay
+    lane_id, delay, xy, s, _ = paths[-1]
+    assert (lane_id, delay) == (reference.map.lanes["1_0"].left, 2.0)
+    np.testing.assert_allclose(xy[0], [reference.ego.x, reference.ego.y])
+    assert np.all(np.diff(s) > 0)
+    stay = reference.ego.speed * 2.0  # 20 m along the ego's lane (y = 0) before the lateral move starts
+    first = xy[s < stay - 1.0]
+    assert np.abs(first[:, 1] - reference.ego.y).max() < 0.05
+    target = reference.map.lanes[lane_id]
+    end = xy[s > stay + reference.ego.speed * config.join_times[1] + 1.0]
+    assert end.size and np.abs(end[:, 1] - target.centerline[0, 1]).max() < 0.05
 
 
 def test_anchors_feasible_reproducible_and_diverse(anchors, reference):
@@ -76,7 +92,13 @@ def test_anchors_feasible_reproducible_and_diverse(anchors, reference):
     assert anchors.states[..., StateIndex.SPEED].min() >= 0.0
     xy = anchors.states[:, 1:, :2]
     dist = np.linalg.norm(xy[:, None] - xy[None], axis=-1).mean(axis=-1)
-    assert np.all(dist[~np.eye(n, dtype=bool)] > 0.5)
+    # Distinct plans, except that a delayed join may match the lane keeping over the 4 s horizon: its 8 s reference
+    # (the lane change after the delay) still differs.
+    ref = anchors.references[:, 1:, :2]
+    ref_dist = np.linalg.norm(ref[:, None] - ref[None], axis=-1).mean(axis=-1)
+    off = ~np.eye(n, dtype=bool)
+    assert np.all(dist[off] > 0.5) or np.all(ref_dist[off] > 0.5)
+    assert np.sum(dist[off] <= 0.5) <= 2  # at most one such pair
     # Lane keeping and lane changing are both represented.
     lanes = {label.split()[0] for label in anchors.labels}
     assert len(lanes) == 2

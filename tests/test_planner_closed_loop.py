@@ -204,6 +204,28 @@ def test_warm_start_is_deterministic_and_reset_forgets():
     np.testing.assert_array_equal(a.plan(scene).trajectory.poses, first.trajectory.poses)
 
 
+def test_consistency_weight_keeps_the_plan_being_executed():
+    """With a dominant consistency cost every cycle after the first keeps the previous plan (the only candidate at
+    zero deviation from it) while that plan stays in the best tier; without it the lane change re-plans at least
+    once in 20 cycles (cycle 11 picks an anchor)."""
+
+    def kinds(weight: float) -> list[str]:
+        scene = _lane_change_scene(None)
+        state, out = state_from_ego(scene.ego), []
+        planner = InteractPlanner(replace(FAST, consistency_weight=weight))
+        for t in range(20):
+            result = planner.plan(replace(scene, ego=_ego_state(state), timestep=t))
+            table = result.extras["candidates"]
+            best = max(tier for _, _, tier, _ in table)
+            keep = t > 0 and next(tier for kind, _, tier, _ in table if kind == "previous") == best
+            out.append(result.extras["selected_candidate"] if keep or t == 0 else "previous")
+            state = _step(state, result.trajectory)
+        return out
+
+    assert set(kinds(100.0)[1:]) == {"previous"}
+    assert set(kinds(0.0)[1:]) != {"previous"}
+
+
 def test_closed_loop_driver_counts_emergency_brakes_and_resets_the_planner():
     """Stopped cars across both lanes 4 m ahead at 10 m/s: every candidate collides, so the step's plan is the
     emergency stop, and the run's metadata counts it; a new driver resets the planner's memory."""

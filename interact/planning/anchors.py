@@ -70,6 +70,11 @@ class AnchorConfig:
     "varying the point"; distance = max(min_join_distance, v0 * time))."""
     min_join_distance: float = 8.0
     """Shortest chord [m] of a join (so a standing ego still gets a drivable curve)."""
+    join_delays: tuple[float, ...] = (1.5, 3.0)
+    """Delays [s] of extra paths into each neighbour lane that first follow the ego's lane for
+    ``max(min_join_distance, v0 * delay)`` and then join over ``v0 * join_times[1]`` (ours: every join of Sec. III-A
+    leaves at once, so when a car runs beside the ego no lane change is admissible until it has gone; a delayed
+    join, with the target lane's IDM braking behind that car, drops back into the gap it leaves)."""
     fallback_speed_limit: float = 15.0
     """v_lim [m/s] where a lane has none (PDM-Closed's fallback_target_velocity, REFERENCE §2)."""
     reference_steps: int = 90
@@ -111,9 +116,11 @@ class AnchorConfig:
         """The paper's literal anchor generation (Sec. III-A): Eq. 1-2 speed profiles, fixed join times, the
         route lane as a path wherever it is, farthest-point sampling over all candidates."""
         return cls(speed_model="constant-rate", max_lateral_accel=0.0, join_max_heading_change=float("inf"),
-                   one_lane_at_a_time=False, admissible_first=False, lane_coverage=False)
+                   one_lane_at_a_time=False, admissible_first=False, lane_coverage=False, join_delays=())
 
     def __post_init__(self) -> None:
+        if any(not delay > 0.0 for delay in self.join_delays):
+            raise ValueError(f"join_delays must be positive [s], got {self.join_delays!r}")
         if self.speed_model not in ("idm", "constant-rate"):
             raise ValueError(f"speed_model must be 'idm' or 'constant-rate', got {self.speed_model!r}")
         if self.max_lateral_accel < 0 or self.max_yaw_rate <= 0 or self.curve_decel <= 0:
@@ -277,6 +284,32 @@ def candidate_paths(
             rest = xy[s > s_join + 0.5]
             path = np.concatenate([curve, rest], axis=0)
             out.append((lane_id, join_time, path, polyline_arclength(path), limit))
+        if lane_id == here:
+            here_path = (xy, s, float(s_ego[0]))
+        elif config.join_delays:
+            out += _delayed_joins(start, here_path, lane_id, xy, s, limit, ego.speed, config)
+    return out
+
+
+def _delayed_joins(start: np.ndarray, here_path: tuple[np.ndarray, np.ndarray, float], lane_id: str,
+                   xy: np.ndarray, s: np.ndarray, limit: float, speed: float,
+                   config: AnchorConfig) -> list[tuple[str, float, np.ndarray, np.ndarray, float]]:
+    """``join_delays``' paths into lane ``lane_id`` (centreline xy, s): a Bézier onto the ego's lane (``here_path``:
+    its centreline xy, s and the ego's arc length on it) at the delay distance, a second Bézier from there onto
+    the target lane, then the target lane. Labelled by their delay as the join time (lane id, time, xy, s, limit)."""
+    here_xy, here_s, s_here = here_path
+    out = []
+    for delay in config.join_delays:
+        stay = max(config.min_join_distance, speed * delay)
+        p_stay, h_stay = interpolate_polyline(here_xy, here_s, np.array([s_here + stay]))
+        mid = np.array([p_stay[0, 0], p_stay[0, 1], h_stay[0]])
+        s_mid, _ = project_to_polyline(mid[None, :2], xy, s)
+        s_join = float(s_mid[0]) + max(config.min_join_distance, speed * config.join_times[len(config.join_times) // 2])
+        p_join, h_join = interpolate_polyline(xy, s, np.array([s_join]))
+        first = bezier_join(start, mid)
+        second = bezier_join(mid, np.array([p_join[0, 0], p_join[0, 1], h_join[0]]))
+        path = np.concatenate([first, second[1:], xy[s > s_join + 0.5]], axis=0)
+        out.append((lane_id, delay, path, polyline_arclength(path), limit))
     return out
 
 

@@ -128,6 +128,14 @@ class InteractConfig:
     previous_bonus: float = 0.01
     """Bonus added to the selection key of the previous plan itself (ours; with ``plan_consistency``): a plan
     is kept unless another in its tier is better by this much."""
+    consistency_weight: float = 0.01
+    """[1/m] subtracted from the selection key per metre of mean distance between a candidate's executed positions
+    and the previous plan's over the next ``consistency_steps`` (ours; with ``plan_consistency``; Apollo-style
+    consistency cost): a plan that differs a lot from the one being executed has to be that much better, so the
+    ego does not alternate between intents that score alike."""
+    consistency_steps: int = 20
+    """Steps [0.1 s] over which ``consistency_weight`` compares a candidate with the previous plan (2 s, the plan
+    consistency metric's horizon)."""
 
     @classmethod
     def paper(cls) -> InteractConfig:
@@ -136,7 +144,8 @@ class InteractConfig:
         return cls(anchors=AnchorConfig.paper(), brake_when_inadmissible=False, strict_selection=False,
                    safety_forecast=False,
                    execution_consistent=False, brake_candidate=False, rear_gap=None, plan_consistency=False,
-                   lane_hysteresis=0.0, previous_bonus=0.0, goal_lane_bonus=0.0, discomfort_penalty=0.0)
+                   lane_hysteresis=0.0, previous_bonus=0.0, goal_lane_bonus=0.0, discomfort_penalty=0.0,
+                   consistency_weight=0.0)
 
 
 @dataclass(frozen=True)
@@ -365,6 +374,10 @@ class InteractPlanner:
         if memory is not None:
             key += cfg.lane_hysteresis * np.array([lane is not None and lane == memory.lane_id for lane in lanes])
             key += cfg.previous_bonus * np.array([kind == "previous" for kind in kinds])
+            if cfg.consistency_weight > 0.0:
+                ahead = executed[:, 1: cfg.consistency_steps + 1, :2]
+                deviation = np.linalg.norm(ahead - ahead[kinds.index("previous")], axis=-1).mean(axis=-1)
+                key -= cfg.consistency_weight * deviation
         best_tier = tier.max()
         key = np.where(tier == best_tier, key, -np.inf)
         chosen = int(np.argmax(key))
