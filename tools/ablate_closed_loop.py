@@ -34,6 +34,8 @@ VARIANTS = {
     "no-brake-candidates": {"brake_candidate": False},
     "no-comfort-penalty": {"discomfort_penalty": 0.0, "comfort_history_steps": 0},
     "no-curvature-cap": {"anchors": "no-curvature-cap"},
+    "no-join-delays": {"anchors": "no-join-delays"},
+    "no-consistency-cost": {"consistency_weight": 0.0},
 }
 """Variant name -> the ``InteractConfig`` fields it changes (None: ``InteractConfig.paper()``)."""
 
@@ -50,6 +52,8 @@ def make_config(variant: str):
     elif changes.get("anchors") == "no-curvature-cap":  # neither the speed cap nor the turn-capped joins
         changes = {**changes, "anchors": replace(AnchorConfig(), max_lateral_accel=0.0,
                                                  join_max_heading_change=float("inf"))}
+    elif changes.get("anchors") == "no-join-delays":
+        changes = {**changes, "anchors": replace(AnchorConfig(), join_delays=())}
     return replace(InteractConfig(), **changes)
 
 
@@ -95,17 +99,20 @@ def table(rows: list[dict]) -> str:
 
 
 def main() -> None:
-    from interact.sim.scenarios import SUITES
+    from interact.sim.scenarios import SUITES, parse_scenario_id
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--suite", default="tune")
     parser.add_argument("--limit-types", default=None, help="comma-separated scenario types to keep")
+    parser.add_argument("--ids", default=None, help="comma-separated scenario ids (any tuning id) instead of --suite")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     types = None if args.limit_types is None else set(args.limit_types.split(","))
     ids = [s.id for s in SUITES[args.suite] if types is None or s.key.type in types]
+    if args.ids is not None:
+        ids = [i for i in args.ids.split(",") if types is None or parse_scenario_id(i).type in types]
     variants = args.variants.split(",")
     unknown = sorted(set(variants) - set(VARIANTS))
     if unknown:
