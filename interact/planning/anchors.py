@@ -245,17 +245,25 @@ def leader_obstacles(scene: Scene, config: AnchorConfig, vehicle: VehicleParams)
     return obstacles_from(scene, forecast, vehicle)
 
 
+def route_lane_at_ego(scene: Scene) -> str:
+    """The route lane nearest to the ego (``RoadMap.nearest_lane`` among ``scene.route.lane_ids``, matching the
+    ego's heading); ``KeyError`` when no route lane is in the map."""
+    ego = scene.ego
+    return scene.map.nearest_lane(np.array([ego.x, ego.y]), ego.heading, candidates=scene.route.lane_ids)[0]
+
+
 def candidate_paths(
-    scene: Scene, config: AnchorConfig, here: str | None = None
+    scene: Scene, config: AnchorConfig, here: str | None = None, route_lane: str | None = None
 ) -> list[tuple[str, float, np.ndarray, np.ndarray, float]]:
     """Bézier-joined paths: (lane id, join time, xy (P, 2), s (P,), speed limit) per candidate path.
-    ``here`` is the ego's current lane (``paths.current_lane``; computed when not given)."""
+    ``here`` is the ego's current lane (``paths.current_lane``) and ``route_lane`` the route lane nearest to the
+    ego (``route_lane_at_ego``); each is computed when not given."""
     ego = scene.ego
     road = scene.map
     start = np.array([ego.x, ego.y, ego.heading])
     here = current_lane(scene) if here is None else here
     lanes = [here, road.lanes[here].left, road.lanes[here].right]
-    route_here, _ = road.nearest_lane(start[:2], ego.heading, candidates=scene.route.lane_ids)
+    route_here = route_lane_at_ego(scene) if route_lane is None else route_lane
     if not config.one_lane_at_a_time or route_here in lanes:
         lanes.append(route_here)
     limit_here = road.lanes[here].speed_limit or config.fallback_speed_limit
@@ -324,14 +332,16 @@ def generate_anchors(
     here: str | None = None,
     obstacles: Obstacles | None = None,
     admissible_fn: Callable[[np.ndarray], np.ndarray] | None = None,
+    route_lane: str | None = None,
 ) -> AnchorSet:
     """Candidates from paths x speed profiles, tracked, scored by ``score_fn`` (states (1, C, T+1, 7)
     -> (1, C)), and reduced to ``config.num_anchors`` by farthest-point sampling. ``here`` is the
     ego's current lane (computed when not given). ``obstacles`` (the leader candidates of a constant-velocity
     forecast over ``reference_steps``, ``leader_obstacles``) serves ``speed_model="idm"`` (computed when not given);
-    ``admissible_fn`` (states (1, C, T+1, 7) -> (C,) bool) by ``admissible_first``."""
+    ``admissible_fn`` (states (1, C, T+1, 7) -> (C,) bool) by ``admissible_first``; ``route_lane`` is
+    ``candidate_paths``'."""
     ego = scene.ego
-    paths = candidate_paths(scene, config, here)
+    paths = candidate_paths(scene, config, here, route_lane)
     kappa = np.asarray(config.speed_fractions)
     if config.speed_model == "idm":
         if obstacles is None:

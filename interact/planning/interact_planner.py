@@ -21,7 +21,7 @@ from interact.core.dynamics import rollout, state_from_ego, trajectory_from_stat
 from interact.core.geometry import interpolate_polyline, project_to_polyline, wrap_angle
 from interact.core.timing import DT
 from interact.core.types import Scene, Trajectory, VehicleParams
-from interact.planning.anchors import AnchorConfig, AnchorSet, generate_anchors, speed_profile
+from interact.planning.anchors import AnchorConfig, AnchorSet, generate_anchors, route_lane_at_ego, speed_profile
 from interact.planning.cem import CEMConfig, refine
 from interact.planning.paths import current_lane
 from interact.planning.pdm_closed import braking_fallback, braking_fallbacks, obstacles_from
@@ -215,6 +215,10 @@ class InteractPlanner:
         state0 = state_from_ego(scene.ego)
         u_min, u_max = np.asarray(cfg.cem.u_min), np.asarray(cfg.cem.u_max)
         here = current_lane(scene)
+        try:  # one look-up for the anchors' paths and the goal-lane bonus
+            route_lane = route_lane_at_ego(scene)
+        except KeyError:
+            route_lane = None
         norm = progress_normaliser(scene, cfg.anchors, here)
         timings: dict[str, float] = {}
 
@@ -228,6 +232,7 @@ class InteractPlanner:
                 scene, lambda x: self._terms(x, rank_ctx, norm).total, cfg.anchors, u_min, u_max, vehicle, cfg.lqr,
                 here, obstacles=obstacles_from(scene, cv, vehicle),
                 admissible_fn=lambda x: score_discrete(x, rank_ctx, norm).multiplicative[0] >= 1.0,
+                route_lane=route_lane,
             )
         else:
             anchors = hold_course_anchors(state0, cfg.anchors, vehicle)
@@ -262,7 +267,7 @@ class InteractPlanner:
         if cfg.strict_selection:
             safety_ctx = rank_ctx if cfg.safety_forecast and np.any(self._cv.braking(scene) < 0.0) else None
             choice = self._select_strict(scene, state0, anchors, refined, refined_u, ctx, prediction, norm, here,
-                                         memory, safety_ctx)
+                                         memory, safety_ctx, route_lane)
         else:
             choice = self._select_paper(scene, anchors, refined, refined_u, ctx, norm)
         trajectory, selected, terms, emergency = choice.trajectory, choice.selected, choice.terms, choice.emergency
@@ -305,7 +310,8 @@ class InteractPlanner:
 
     def _select_strict(self, scene: Scene, state0: np.ndarray, anchors: AnchorSet, refined: np.ndarray,
                        refined_u: np.ndarray, ctx: ScoringContext, prediction, norm: float, here: str,
-                       memory: _Memory | None, safety_ctx: ScoringContext | None = None) -> _Choice:
+                       memory: _Memory | None, safety_ctx: ScoringContext | None = None,
+                       route_lane: str | None = None) -> _Choice:
         """Tiered selection by the discrete PDM score of the executed candidates (``InteractConfig.strict_selection``).
 
         Candidates: the N refined plans (as extended 8 s references), their N anchors (their references), the
@@ -370,7 +376,7 @@ class InteractPlanner:
             comfort_ok = comfortable(joined, ctx.dt, vehicle.rear_axle_to_center, first, -edge)
         key = continuous.total[pick] - cfg.discomfort_penalty * ~comfort_ok
         if cfg.goal_lane_bonus > 0.0 and here not in scene.route.lane_ids:  # a lane change the route demands
-            key += cfg.goal_lane_bonus * lanes_gained(scene, here, lanes)
+            key += cfg.goal_lane_bonus * lanes_gained(scene, here, lanes, route_lane)
         if memory is not None:
             key += cfg.lane_hysteresis * np.array([lane is not None and lane == memory.lane_id for lane in lanes])
             key += cfg.previous_bonus * np.array([kind == "previous" for kind in kinds])
@@ -419,16 +425,16 @@ class _Choice:
     """Per final candidate (strict selection): kind, lane, tier and selection key (NaN outside the best tier)."""
 
 
-def lanes_gained(scene: Scene, here: str, lanes: list[str | None]) -> np.ndarray:
-    """(C,) lanes by which each candidate lane is closer to the route lane beside the ego than ``here`` is: the
-    number of lateral (left / right neighbour) steps from ``here`` to it minus that from the candidate's lane;
-    0 for lanes without a lateral connection to it (or None)."""
+def lanes_gained(scene: Scene, here: str, lanes: list[str | None], target: str | None = None) -> np.ndarray:
+    """(C,) lanes by which each candidate lane is closer to the route lane beside the ego (``target``, default
+    ``route_lane_at_ego``) than ``here`` is: the number of lateral (left / right neighbour) steps from ``here`` to it
+    minus that from the candidate's lane; 0 for lanes without a lateral connection to it (or None)."""
     road = scene.map
-    ego = scene.ego
-    try:
-        target, _ = road.nearest_lane(np.array([ego.x, ego.y]), ego.heading, candidates=scene.route.lane_ids)
-    except KeyError:
-        return np.zeros(len(lanes))
+    if target is None:
+        try:
+            target = route_lane_at_ego(scene)
+        except KeyError:
+            return np.zeros(len(lanes))
     steps = {target: 0}
     frontier = [target]
     while frontier:  # breadth-first over same-direction neighbours
