@@ -232,10 +232,17 @@ def test_commonroad_goal_region(commonroad):
 
 def test_commonroad_reader_needs_no_protobuf(commonroad):
     """commonroad-io pins protobuf 3.20; its protobuf reader breaks under the newer protobuf that ray installs, and
-    the XML files need only its XML reader."""
+    the XML files need only its XML reader (checked in a fresh interpreter: other tests import commonroad-io's writer,
+    which loads the protobuf modules)."""
+    import subprocess
     import sys
 
-    assert "commonroad.common.reader.file_reader_protobuf" not in sys.modules
+    name, _ = commonroad
+    code = ("import sys; from interact.io.commonroad import import_commonroad; "
+            f"import_commonroad({str(DATA / 'commonroad' / name)!r}); "
+            "print('commonroad.common.reader.file_reader_protobuf' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
 
 
 def test_av2_ego_acceleration_is_fitted_over_recent_steps(av2):

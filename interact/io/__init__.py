@@ -19,9 +19,9 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from interact.core.errors import UserError
-from interact.core.geometry import polyline_arclength
-from interact.core.roadmap import RoadMap, task_window
-from interact.core.types import Agents, Scene
+from interact.core.geometry import polyline_arclength, wrap_angle
+from interact.core.roadmap import MAX_RASTER_CELLS, RoadMap, map_bounds, task_window
+from interact.core.types import Agents, Scene, SignalState
 from interact.core.validation import MAX_ABS_COORDINATE
 
 HISTORY_STEPS = 21
@@ -75,6 +75,76 @@ def focus(scene: Scene, *tracks: np.ndarray) -> Scene:
     return scene if focused is road else replace(scene, map=focused)
 
 
+CROP_MARGIN = 100.0
+"""[m] a large map keeps the lanes within this distance of the task's bounding box (``crop_map``): 8 s at 45 km/h
+beyond the route, more than the planner's 4 s horizon and the agents it reacts to."""
+
+
+def crop_map(road: RoadMap, points: np.ndarray, margin: float = CROP_MARGIN, keep: Sequence[str] = ()) -> RoadMap:
+    """``road`` without the lanes, areas and crosswalks that lie wholly outside the bounding box of ``points``
+    (N, 2) [m] (the ego, its route, a recorded ego track) grown by ``margin`` [m], when the whole map exceeds the
+    raster budget (``MAX_RASTER_CELLS`` at its resolution); otherwise ``road`` itself. Lanes in ``keep`` (the route)
+    always stay; references to dropped lanes are removed; ``metadata['cropped']`` records the window and how many
+    lanes were dropped. A city-sized CommonRoad or Waymo map then costs what the task needs, not what the map holds.
+    """
+    lo, hi = map_bounds(road)
+    extent = hi - lo
+    if extent[0] * extent[1] / road.resolution**2 <= MAX_RASTER_CELLS:
+        return road
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) == 0:
+        return road
+    w_lo, w_hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+
+    def inside(xy: np.ndarray) -> bool:
+        return bool(np.any(np.all((xy >= w_lo) & (xy <= w_hi), axis=1)))
+
+    kept = {k for k, lane in road.lanes.items() if k in set(keep) or inside(lane.centerline)}
+    if len(kept) == len(road.lanes):
+        return road
+
+    def ref(lane_id: str | None) -> str | None:
+        return lane_id if lane_id in kept else None
+
+    lanes = {
+        k: replace(lane, left=ref(lane.left), right=ref(lane.right), opposite=ref(lane.opposite),
+                   successors=tuple(s for s in lane.successors if s in kept),
+                   predecessors=tuple(s for s in lane.predecessors if s in kept))
+        for k, lane in road.lanes.items() if k in kept
+    }
+    meta = {**road.metadata, "cropped": {"window_m": [*map(float, w_lo), *map(float, w_hi)],
+                                         "lanes_dropped": len(road.lanes) - len(kept)}}
+    return replace(road, lanes=lanes, areas=tuple(a for a in road.areas if inside(a)),
+                   crosswalks=tuple(c for c in road.crosswalks if inside(c)), metadata=meta)
+
+
+def resample_recording(agents: Agents, src_dt: float, dt: float) -> Agents:
+    """``agents`` (A, T) recorded every ``src_dt`` [s] resampled to every ``dt`` [s] from the same time 0: column ``j``
+    is time ``j * dt``. Positions and velocities are interpolated linearly, headings along the shorter arc (across
+    +-pi), between the two recorded samples around each time; a time is valid where both are (or where it coincides
+    with a valid sample, whose values it then takes exactly). Columns run to the last recorded time."""
+    if abs(src_dt - dt) <= 1e-12:
+        return agents
+    last_time = (agents.x.shape[1] - 1) * src_dt
+    num = int(np.floor(last_time / dt + 1e-9)) + 1
+    pos = np.arange(num) * dt / src_dt  # fractional source column of each new column
+    i = np.floor(pos + 1e-9).astype(int)
+    f = pos - i
+    f[f < 1e-9] = 0.0  # a shared time stamp takes the recorded value exactly
+    j = np.minimum(i + 1, agents.x.shape[1] - 1)
+    exact = f == 0.0
+    valid = agents.valid[:, i] & (agents.valid[:, j] | exact)
+
+    def lerp(v: np.ndarray) -> np.ndarray:
+        return np.where(exact, v[:, i], v[:, i] + f * (v[:, j] - v[:, i]))
+
+    dh = wrap_angle(agents.heading[:, j] - agents.heading[:, i])
+    heading = np.where(exact, agents.heading[:, i], wrap_angle(agents.heading[:, i] + f * dh))
+    return Agents(agents.ids, agents.types, agents.length, agents.width, lerp(agents.x), lerp(agents.y),
+                  heading, lerp(agents.vx), lerp(agents.vy), valid)
+
+
 @dataclass(frozen=True)
 class EgoTrack:
     """A recorded ego trajectory (AV2's "AV" track). Arrays (T,): column ``j`` is recording step ``j``.
@@ -101,9 +171,14 @@ class GoalRegion:
 
     ``lane_ids``: the ego's box centre lies in one of these lanes (their polygons; empty: no lane condition).
     ``xy`` (2,) [m]: the ego's rear axle within ``radius`` [m] of this point (None: no point condition).
+    ``shapes``: polygons (V, 2) [m]; the ego's box centre lies in one of them (empty: no shape condition;
+    CommonRoad's rectangles, circles, polygons and shape groups).
     ``steps``: (first, last) recording steps, inclusive (None: any time). ``speed`` (lo, hi) [m/s] and
     ``heading`` (lo, hi) [rad, the interval from lo counter-clockwise to hi]: bounds on the ego's state
-    (None: unbounded). With neither lanes nor a point the goal is only a time interval.
+    (None: unbounded). With neither lanes, a point nor shapes the goal is only a time / speed / heading condition.
+    ``alternatives``: where non-empty, the goal is reached when any one of these regions is (CommonRoad's goal
+    states are alternatives); the fields above are then their union / hull, which the route and the progress
+    reference use.
     """
 
     lane_ids: tuple[str, ...] = ()
@@ -112,6 +187,8 @@ class GoalRegion:
     steps: tuple[int, int] | None = None
     speed: tuple[float, float] | None = None
     heading: tuple[float, float] | None = None
+    shapes: tuple[np.ndarray, ...] = ()
+    alternatives: tuple[GoalRegion, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -123,13 +200,16 @@ class ImportedScene:
     column ``j`` is recording step ``j`` (so ``recorded.x[:, scene.timestep]`` is the current step);
     ``valid`` is False where an agent was not observed. ``ego``: the recorded ego, or None where the
     source has none (CommonRoad planning problems only give the initial state). ``goal``: the mission's
-    goal region (CommonRoad: the planning problem's goal; AV2: the AV's last recorded position).
+    goal region (CommonRoad: the planning problem's goal; AV2: the AV's last recorded position). ``signals``: the
+    traffic-signal states of every recording step (``signals[j]`` at step ``j``, so ``signals[scene.timestep]`` is
+    ``scene.signals``); empty where the source has no signals.
     """
 
     scene: Scene
     recorded: Agents
     ego: EgoTrack | None
     goal: GoalRegion
+    signals: tuple[tuple[SignalState, ...], ...] = ()
 
 
 def resample_polyline(xy: np.ndarray, num: int) -> np.ndarray:

@@ -1,16 +1,23 @@
-"""CommonRoad scenario XML (formats 2018b and 2020a) → ``ImportedScene``. Needs the extra ``[commonroad]``.
+"""CommonRoad scenarios (XML 2018b / 2020a; protobuf ``.pb``) → ``ImportedScene``. Needs the extra ``[commonroad]``.
 
 CommonRoad conventions this converts from: states give the vehicle / obstacle CENTRE, ``orientation``
-[rad] and a scalar ``velocity`` [m/s] along it; lanelets are left/right boundary polylines in driving
-direction with adjacency flags saying whether the neighbour runs the same way; a planning problem holds
-the ego's initial state and a goal region (lanelets, a shape, or only a time interval).
+[rad] and a scalar ``velocity`` [m/s] along it, at integer steps of the file's ``timeStepSize`` (resampled here to
+the scene's 0.1 s, ``resample_recording``); lanelets are left/right boundary polylines in driving direction with
+adjacency flags saying whether the neighbour runs the same way; traffic lights sit on the lanelets they stop, with a
+cycle of colours in time steps; a planning problem holds the ego's initial state and a goal of one or more
+alternative states (a point, a rectangle, a circle, a polygon, a shape group or lanelets, and / or time, velocity
+and orientation intervals). Files without a planning problem (maps) cannot be planned on and say so.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import tempfile
+import warnings
 import xml.etree.ElementTree as ET
 from collections import deque
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +25,20 @@ import numpy as np
 from interact.core.errors import InvalidSceneError
 from interact.core.geometry import wrap_angle
 from interact.core.roadmap import Lane, LaneKind, RoadMap
-from interact.core.types import Agents, AgentType, EgoState, Route, Scene, VehicleParams
+from interact.core.timing import DT
+from interact.core.types import Agents, AgentType, EgoState, Route, Scene, SignalState, VehicleParams
 from interact.io import (
+    GOAL_RADIUS_M,
     GoalRegion,
     ImportedScene,
     SceneImportError,
     check_file,
     check_points,
+    crop_map,
     focus,
     history_window,
     lane_geometry,
+    resample_recording,
     route_to_goal,
 )
 
@@ -44,6 +55,14 @@ MAX_STEPS = 10_000
 a huge ``time`` must not size them (CommonRoad benchmarks last a few hundred steps)."""
 MAX_GRID_CELLS = 4_000_000
 """Obstacles x steps of the recorded grids (six float64 grids: ~200 MB)."""
+
+MAX_TIME_STEP_S = 1.0
+"""[s] the coarsest ``timeStepSize`` resampled to 0.1 s (CommonRoad files use 0.04-0.2 s; beyond 1 s linear
+interpolation no longer follows a vehicle through a turn)."""
+GOAL_LANE_SEARCH_M = 10.0
+"""[m] a goal shape or point over no lanelet routes to the nearest lane within this distance of its centre."""
+CIRCLE_VERTICES = 32
+"""Vertices of the polygon a circular goal becomes (area within 0.7 % of the circle's)."""
 
 TIME_ONLY_ROUTE_MARGIN = 50.0
 """[m] a time-only goal's route covers beyond the distance the ego drives at its initial speed until the goal time."""
@@ -67,13 +86,14 @@ class CommonRoadImportError(SceneImportError):
 
 
 def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: VehicleParams | None = None) -> ImportedScene:
-    """Import a CommonRoad scenario with its (first) planning problem.
+    """Import a CommonRoad scenario (``.xml``; ``.pb`` protobuf) with its (first) planning problem.
 
-    ``ego_time_step`` is the current step of the scene: it must be the planning problem's initial time
-    step, the only step at which the ego is known (CommonRoad benchmarks start at 0, so agents then have
-    no history). ``vehicle`` is the ego geometry (default the Pacifica) used to move the problem's
-    centre position to the rear axle. Raises ``CommonRoadImportError`` for a missing or malformed file,
-    an unsupported ``commonRoadVersion``, no planning problem, or a goal that no lane reaches.
+    ``ego_time_step`` is the current step of the scene in 0.1 s steps: it must be the planning problem's initial
+    time step (converted from the file's time step), the only step at which the ego is known (CommonRoad benchmarks
+    start at 0, so agents then have no history). ``vehicle`` is the ego geometry (default the Pacifica) used to move
+    the problem's centre position to the rear axle. Raises ``CommonRoadImportError`` (one line naming the file and
+    the problem) for a missing or malformed file, an unsupported ``commonRoadVersion`` or time step, a map without a
+    planning problem, a planning problem without a map, or a goal that no lane reaches.
     """
     path = Path(path)
     try:
@@ -89,40 +109,36 @@ def _import_commonroad(path: Path, ego_time_step: int, vehicle: VehicleParams | 
     vehicle = vehicle if vehicle is not None else VehicleParams()
     if isinstance(ego_time_step, bool) or not isinstance(ego_time_step, int):
         raise CommonRoadImportError(path, f"ego_time_step must be an integer, got {ego_time_step!r}")
-    version = _check_file(path)
-    try:
-        # The XML reader itself rather than ``CommonRoadFileReader``, which only delegates XML files to it: that
-        # facade also imports commonroad-io's protobuf reader, whose generated modules (protoc 3.20, pinned
-        # protobuf==3.20.2) fail to import under the newer protobuf that other packages (e.g. ray) install.
-        from commonroad.common.reader.file_reader_xml import XMLFileReader
-    except ModuleNotFoundError as exc:
-        raise CommonRoadImportError(path, "needs commonroad-io >= 2024.1: pip install 'interact[commonroad]'") from exc
-    reader_log = logging.getLogger(XMLFileReader.__module__)
-    level = reader_log.level
-    # The reader warns once per junction that 2020a's successorsLeft/Right/Straight are "of deprecated format",
-    # which it converts itself: tens of lines that say nothing to the user.
-    reader_log.setLevel(logging.ERROR)
-    try:
-        scenario, problems = XMLFileReader(str(path)).open()
-    except Exception as exc:  # noqa: BLE001 - the reader raises many types for bad content; name the file
-        raise CommonRoadImportError(path, f"cannot read the scenario ({type(exc).__name__}: {exc})") from exc
-    finally:
-        reader_log.setLevel(level)
-    if problems is None or not problems.planning_problem_dict:
-        raise CommonRoadImportError(path, "has no planning problem (the ego's initial state and goal)")
-    if not abs(float(scenario.dt) - 0.1) <= 1e-9:  # written so that NaN fails too
-        raise CommonRoadImportError(path, f"time step {scenario.dt} s is not the planner's 0.1 s")
+    scenario, problems, version, points = _read_protobuf(path) if path.suffix == ".pb" else _read_xml(path)
+    network = scenario.lanelet_network
+    has_problem = problems is not None and bool(problems.planning_problem_dict)
+    if not has_problem:
+        empty = not (scenario.dynamic_obstacles or scenario.static_obstacles)
+        raise CommonRoadImportError(path, f"{'map only, ' if empty else ''}not a planning scene: has no planning "
+                                          f"problem (the ego's initial state and goal); it holds {_contents(scenario)}")
+    if not any(not _is_crosswalk(ll) for ll in network.lanelets):
+        raise CommonRoadImportError(path, "planning problem only, not a planning scene: no lanelets (a map is "
+                                          "needed to plan)")
+    src_dt = float(scenario.dt)
+    if not 0.0 < src_dt <= MAX_TIME_STEP_S:  # written so that NaN fails too
+        raise CommonRoadImportError(path, f"time step (timeStepSize) {src_dt} s is outside (0, {MAX_TIME_STEP_S}] s")
+    ratio = src_dt / DT  # scene steps per file step
     problem_id, problem = min(problems.planning_problem_dict.items())
 
     road = _road_map(scenario, path)
-    recorded = _recorded_agents(scenario, ego_time_step)
+    recorded = resample_recording(_recorded_agents(scenario, int(problem.initial_state.time_step)), src_dt, DT)
     init = problem.initial_state
-    if int(init.time_step) != ego_time_step:
+    init_step = float(init.time_step) * ratio
+    if abs(init_step - round(init_step)) > 1e-6:
+        raise CommonRoadImportError(path, f"planning problem initial time step {init.time_step} at {src_dt} s is "
+                                          f"not on the 0.1 s grid")
+    if round(init_step) != ego_time_step:
         raise CommonRoadImportError(
-            path, f"ego_time_step {ego_time_step} is not the planning problem's initial time step {init.time_step}"
+            path, f"ego_time_step {ego_time_step} is not the planning problem's initial time step "
+                  f"{round(init_step)}" + ("" if ratio == 1.0 else f" (step {init.time_step} at {src_dt} s)")
         )
     heading = float(wrap_angle(float(init.orientation)))
-    centre = np.asarray(init.position, float)
+    centre = _point(init.position)[:2]
     bad = check_points(centre, "the planning problem's initial position")
     if bad:
         raise CommonRoadImportError(path, bad)
@@ -132,28 +148,187 @@ def _import_commonroad(path: Path, ego_time_step: int, vehicle: VehicleParams | 
         speed=float(init.velocity), acceleration=float(getattr(init, "acceleration", 0.0) or 0.0),
         yaw_rate=float(getattr(init, "yaw_rate", 0.0) or 0.0),
     )
-    route, goal_meta, goal = _route(road, problem, scenario, centre, heading, float(init.velocity), path)
+    last_step = recorded.x.shape[1] - 1
+    route, goal_meta, goal = _route(road, problem, network, centre, heading, float(init.velocity), ratio,
+                                    last_step, path, {k: xy for (pid, k), xy in points.items() if pid == problem_id})
+    task = [centre[None], *(road.lanes[i].centerline for i in route.lane_ids), *goal.shapes]
+    road = crop_map(road, np.concatenate(task), keep=route.lane_ids)
+    signals = _signals(scenario, road, last_step, ratio)
     meta = {
         "source": "commonroad", "name": str(scenario.scenario_id), "file": path.name, "format_version": version,
-        "planning_problem_id": int(problem_id), "goal": goal_meta,
+        "time_step_s": src_dt, "planning_problem_id": int(problem_id), "goal": goal_meta,
     }
     scene = Scene(
         map=road, ego=ego, agents=history_window(recorded, ego_time_step), route=route, vehicle=vehicle,
-        timestep=ego_time_step, metadata=meta,
+        timestep=ego_time_step, metadata=meta, signals=signals[ego_time_step] if signals else (),
     )
     scene = focus(scene)
     try:
         scene.validate()
     except InvalidSceneError as exc:
         raise CommonRoadImportError(path, f"imports to an invalid scene ({exc})") from exc
-    return ImportedScene(scene=scene, recorded=recorded, ego=None, goal=goal)
+    return ImportedScene(scene=scene, recorded=recorded, ego=None, goal=goal, signals=signals)
 
 
-def _check_file(path: Path) -> str:
-    """Parse the root element: reports malformed XML and unsupported versions before the reader sees the file."""
+def _contents(scenario) -> str:
+    """What a scenario holds, for the messages of files that are not planning scenes."""
+    network = scenario.lanelet_network
+    obstacles = len(scenario.dynamic_obstacles) + len(scenario.static_obstacles)
+    return (f"{len(network.lanelets)} lanelets, {len(network.traffic_lights)} traffic lights, "
+            f"{len(network.traffic_signs)} traffic signs, {obstacles} obstacles")
+
+
+@contextlib.contextmanager
+def _quiet_reader(module: str):
+    """The reader's logger at ERROR while reading: it warns once per junction that 2020a's successorsLeft/Right/
+    Straight are "of deprecated format", which it converts itself: tens of lines that say nothing to the user."""
+    log = logging.getLogger(module)
+    level = log.level
+    log.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        log.setLevel(level)
+
+
+def _read_xml(path: Path):
+    """(scenario, planning problem set, commonRoadVersion) of an XML file, through commonroad-io's XML reader."""
+    version, tree = _check_file(path)
+    points = _goal_points(tree)
+    try:
+        # The XML reader itself rather than ``CommonRoadFileReader``, which only delegates XML files to it: that
+        # facade also imports commonroad-io's protobuf reader, whose generated modules (protoc 3.20, pinned
+        # protobuf==3.20.2) fail to import under the newer protobuf that other packages (e.g. ray) install.
+        from commonroad.common.reader.file_reader_xml import XMLFileReader
+    except ModuleNotFoundError as exc:
+        raise CommonRoadImportError(path, "needs commonroad-io >= 2024.1: pip install 'interact[commonroad]'") from exc
+    with _quiet_reader(XMLFileReader.__module__), warnings.catch_warnings():
+        # "Not a valid scenario ID" for benchmark ids outside CommonRoad's naming scheme (e.g. ZAM_test_0-1).
+        warnings.simplefilter("ignore", UserWarning)
+        try:
+            if points:  # the goal points replaced by circles (_goal_points): the reader reads a copy
+                with tempfile.TemporaryDirectory() as tmp:
+                    copy = Path(tmp) / path.name
+                    tree.write(copy)
+                    scenario, problems = XMLFileReader(str(copy)).open()
+            else:
+                scenario, problems = XMLFileReader(str(path)).open()
+        except Exception as exc:  # noqa: BLE001 - the reader raises many types for bad content; name the file
+            raise CommonRoadImportError(path, f"cannot read the scenario ({type(exc).__name__}: {exc})") from exc
+    return scenario, problems, version, points
+
+
+def _goal_points(tree: ET.ElementTree) -> dict[tuple[int, int], np.ndarray]:
+    """The goal states whose position is a point, {(planning problem id, goal state index): (2,) [m]}, each replaced
+    in ``tree`` by a circle of ``GOAL_RADIUS_M``: the format allows a point, commonroad-io's reader refuses one
+    (its goal positions must be occupancies), and the importer gives the point back its own condition."""
+    points = {}
+    for problem in tree.getroot().iter("planningProblem"):
+        for k, state in enumerate(problem.findall("goalState")):
+            position = state.find("position")
+            point = None if position is None else position.find("point")
+            if point is None:
+                continue
+            xy = np.array([float(point.findtext("x")), float(point.findtext("y"))])
+            points[(int(problem.get("id")), k)] = xy
+            position.remove(point)
+            circle = ET.SubElement(position, "circle")
+            ET.SubElement(circle, "radius").text = repr(GOAL_RADIUS_M)
+            centre = ET.SubElement(circle, "center")
+            ET.SubElement(centre, "x").text, ET.SubElement(centre, "y").text = repr(float(xy[0])), repr(float(xy[1]))
+    return points
+
+
+def _read_protobuf(path: Path):
+    """(scenario, planning problem set, format) of a ``.pb`` file.
+
+    Two protobuf layouts exist: the single-file ``CommonRoad`` message of commonroad-io 2022-2023 (the format of
+    ../shared/data's DEU_Starnberg-1_1_T-1.pb), which the commonroad-io releases that this importer needs no longer
+    read, and the 2024 split into map, scenario and dynamic files, whose map file commonroad-io reads alone. A
+    single-file message is identified by its header (field 1: ``ScenarioInformation`` with the version string) and
+    described by counting its top-level fields, so that a map says it is a map; a 2024 map file is read with
+    commonroad-io's map reader. Neither holds a planning problem that this importer can read."""
+    check_file(path, CommonRoadImportError)
+    data = path.read_bytes()
+    fields = _protobuf_fields(data)
+    header = _protobuf_fields(fields.get(1, [b""])[0]) if fields and isinstance(fields.get(1, [b""])[0], bytes) \
+        else None
+    version = header.get(1, [b""])[0] if header else b""
+    if isinstance(version, bytes) and version[:2] == b"20" and len(version) == 5:
+        counts = {name: len(fields.get(number, [])) for number, name in
+                  ((4, "lanelets"), (6, "traffic lights"), (5, "traffic signs"), (8, "static obstacles"),
+                   (9, "dynamic obstacles"), (12, "planning problems"))}
+        described = ", ".join(f"{n} {name}" for name, n in counts.items())
+        if counts["planning problems"] == 0:
+            raise CommonRoadImportError(path, f"map only, not a planning scene: a single-file CommonRoad protobuf "
+                                              f"(format {version.decode()}) with {described}")
+        raise CommonRoadImportError(path, f"single-file CommonRoad protobuf of commonroad-io 2022-2023 (format "
+                                          f"{version.decode()}, {described}): the installed commonroad-io reads "
+                                          "only 2024 protobuf files; convert it to XML with commonroad-io 2023.x")
+    try:
+        from commonroad.common.reader.file_reader_protobuf import ProtobufFileReaderMap
+    except ModuleNotFoundError as exc:
+        raise CommonRoadImportError(path, "needs commonroad-io >= 2024.1: pip install 'interact[commonroad]'") from exc
+    except ImportError as exc:  # the generated modules need protobuf 3.20 (see _read_xml)
+        raise CommonRoadImportError(path, f"commonroad-io's protobuf reader does not load ({exc})") from exc
+    try:
+        network, _ = ProtobufFileReaderMap(str(path)).open()
+    except Exception as exc:  # noqa: BLE001 - a DecodeError or the factories' errors; name the file
+        raise CommonRoadImportError(path, f"not a CommonRoad protobuf file ({type(exc).__name__}: {exc})") from exc
+    raise CommonRoadImportError(path, f"map only, not a planning scene: a CommonRoad 2024 map file with "
+                                      f"{len(network.lanelets)} lanelets, {len(network.traffic_lights)} traffic "
+                                      "lights (the planning problem and obstacles are in its scenario and dynamic "
+                                      "files, which this importer does not combine)")
+
+
+def _protobuf_fields(data: bytes) -> dict[int, list] | None:
+    """Top-level fields of a protobuf message without a schema: field number -> values (varints as int, length-
+    delimited as bytes, fixed 32/64-bit as bytes); None where ``data`` is not a well-formed message."""
+    fields: dict[int, list] = {}
+    pos, end = 0, len(data)
+
+    def varint() -> int:
+        nonlocal pos
+        value = shift = 0
+        while True:
+            if pos >= end or shift > 63:
+                raise ValueError("truncated varint")
+            byte = data[pos]
+            pos += 1
+            value |= (byte & 0x7F) << shift
+            shift += 7
+            if byte < 0x80:
+                return value
+
+    try:
+        while pos < end:
+            key = varint()
+            number, wire = key >> 3, key & 7
+            if wire == 0:
+                value = varint()
+            elif wire in (1, 5):
+                size = 8 if wire == 1 else 4
+                value, pos = data[pos:pos + size], pos + size
+            elif wire == 2:
+                size = varint()
+                value, pos = data[pos:pos + size], pos + size
+            else:
+                return None
+            if pos > end or number == 0:
+                return None
+            fields.setdefault(number, []).append(value)
+    except ValueError:
+        return None
+    return fields
+
+
+def _check_file(path: Path) -> tuple[str, ET.ElementTree]:
+    """Parse the file: reports malformed XML and unsupported versions before the reader sees the file; returns the
+    version and the parsed tree."""
     check_file(path, CommonRoadImportError)
     try:
-        root = ET.parse(path).getroot()
+        tree = ET.parse(path)
+        root = tree.getroot()
     except ET.ParseError as exc:
         raise CommonRoadImportError(path, f"malformed XML ({exc})") from exc
     # commonroad-io keys lanelets and obstacles by id: a second element with an id silently replaced the first.
@@ -172,7 +347,7 @@ def _check_file(path: Path) -> str:
         raise CommonRoadImportError(
             path, f"unsupported commonRoadVersion {version!r} (supported: {', '.join(SUPPORTED_VERSIONS)})"
         )
-    return version
+    return version, tree
 
 
 def _is_crosswalk(lanelet) -> bool:
@@ -302,57 +477,199 @@ def _point(value) -> np.ndarray:
     """(2,) [m] of a position: an array, or commonroad-io's ``Point`` (a shape's centre in newer releases)."""
     if hasattr(value, "x") and hasattr(value, "y"):
         return np.array([float(value.x), float(value.y)])
-    return np.asarray(value, float)
+    return np.asarray(value, float)[:2]
 
 
 def _interval(states, name: str) -> tuple[float, float] | None:
-    """The hull (lo, hi) of attribute ``name``'s intervals over the goal states that set it, else None."""
+    """The hull (lo, hi) of attribute ``name``'s intervals over the goal states that set it, else None (an exact
+    value is the interval of that value)."""
     found = [getattr(st, name) for st in states if getattr(st, name, None) is not None]
     if not found:
         return None
-    return min(float(i.start) for i in found), max(float(i.end) for i in found)
+    lo = [float(getattr(i, "start", i)) for i in found]
+    hi = [float(getattr(i, "end", i)) for i in found]
+    return min(lo), max(hi)
 
 
-def _route(road: RoadMap, problem, scenario, centre: np.ndarray, heading: float, speed: float, path: Path):
-    """Route, goal metadata and ``GoalRegion`` from the goal: its lanelets (or those under its shape), else - a
-    goal given only as a time interval - the straightest successor chain the ego covers until the goal time.
+def _polygons(position) -> list[np.ndarray]:
+    """Polygons (V, 2) [m] of a goal shape (commonroad-io's occupancies: rectangle, circle, polygon, or a group of
+    them), through its shapely geometry; circles become ``CIRCLE_VERTICES``-gons."""
+    import shapely
 
-    A goal of several states becomes the union of their lanelets and the hull of their time, speed and
-    orientation intervals."""
-    goal = problem.goal
-    goal_lanes: list[str] = []
-    for ids in (goal.lanelets_of_goal_position or {}).values():
-        goal_lanes.extend(str(i) for i in ids)
-    has_position = any(getattr(s, "position", None) is not None for s in goal.state_list)
-    if has_position and not goal_lanes:
-        for state in goal.state_list:
-            # A goal shape is one shape or a ShapeGroup of several; each one's centre picks its lanelets.
-            centres = [_point(getattr(s, "center", s)) for s in getattr(state.position, "shapes", [state.position])]
-            for ids in scenario.lanelet_network.find_lanelet_by_position(centres):
-                goal_lanes.extend(str(i) for i in ids)
-    times = _interval(goal.state_list, "time_step")
-    speeds = _interval(goal.state_list, "velocity")
-    headings = _interval(goal.state_list, "orientation")
-    meta = {
-        "lanelets": sorted(set(goal_lanes)),
-        "time_step": None if times is None else [int(times[0]), int(times[1])],
-        "velocity": None if speeds is None else list(speeds),
-        "orientation": None if headings is None else list(headings),
-    }
-    region = GoalRegion(
-        lane_ids=tuple(meta["lanelets"]), steps=None if times is None else (int(times[0]), int(times[1])),
-        speed=speeds, heading=headings,
+    geometry = position.shapely_object
+    out = []
+    for part in getattr(geometry, "geoms", [geometry]):
+        if isinstance(part, shapely.Point):  # a circle given as a point buffer-free: make it a polygon
+            part = part.buffer(float(getattr(position, "radius", 0.0)) or 1e-3, quad_segs=CIRCLE_VERTICES // 4)
+        if hasattr(part, "geoms"):
+            out.extend(_polygons(type("G", (), {"shapely_object": part})()))
+            continue
+        if isinstance(part, shapely.Polygon) and part.area > 0.0:
+            if getattr(position, "radius", None) is not None:  # shapely's circle: a fixed vertex count
+                part = shapely.Point(part.centroid).buffer(float(position.radius), quad_segs=CIRCLE_VERTICES // 4)
+            out.append(np.asarray(part.exterior.coords, float)[:-1])
+    return out
+
+
+def _scene_steps(interval: tuple[float, float] | None, ratio: float) -> tuple[int, int] | None:
+    """A goal time interval in file steps -> (first, last) 0.1 s steps inside it."""
+    if interval is None:
+        return None
+    return int(np.ceil(interval[0] * ratio - 1e-6)), int(np.floor(interval[1] * ratio + 1e-6))
+
+
+def _goal_state(state, lane_ids: list[str], ratio: float, path: Path) -> GoalRegion:
+    """One goal state as a ``GoalRegion``: its lanelets, point or shape, and its time, speed and heading intervals."""
+    position = getattr(state, "position", None)
+    xy, shapes = None, ()
+    if position is not None and not lane_ids:
+        if hasattr(position, "shapely_object") and not isinstance(position, np.ndarray):
+            shapes = tuple(_polygons(position))
+            if not shapes:
+                raise CommonRoadImportError(path, f"goal position {position!r} has no area")
+        else:
+            xy = _point(position)
+        for polygon in shapes if xy is None else (xy,):
+            bad = check_points(polygon, "the goal position")
+            if bad:
+                raise CommonRoadImportError(path, bad)
+    return GoalRegion(
+        lane_ids=tuple(lane_ids), xy=xy, shapes=shapes, steps=_scene_steps(_interval([state], "time_step"), ratio),
+        speed=_interval([state], "velocity"), heading=_interval([state], "orientation"),
     )
+
+
+def _route(road: RoadMap, problem, network, centre: np.ndarray, heading: float, speed: float, ratio: float,
+           last_step: int, path: Path, points: dict[int, np.ndarray]):
+    """Route, goal metadata and ``GoalRegion`` from the goal (module docstring).
+
+    Each goal state is one alternative region (``GoalRegion.alternatives``); the route runs to the lanes of any of
+    them: its lanelets, else the lanes under its shape or point (else the nearest lane within
+    ``GOAL_LANE_SEARCH_M``). A goal without any position (only time, velocity or orientation intervals) routes
+    along the straightest successor chain the ego covers at its initial speed until the goal's last time (or the
+    recording's ``last_step``), plus ``TIME_ONLY_ROUTE_MARGIN``. ``points``: the goal states given as a point, by
+    index (``_goal_points``)."""
+    goal = problem.goal
+    by_state = goal.lanelets_of_goal_position or {}
+    regions = [_goal_state(st, [str(i) for i in by_state.get(k, ())], ratio, path)
+               for k, st in enumerate(goal.state_list)]
+    regions = [replace(r, xy=points[k], shapes=()) if k in points and not r.lane_ids else r
+               for k, r in enumerate(regions)]
+    routing: list[str] = []
+    for region, state in zip(regions, goal.state_list, strict=True):
+        routing.extend(region.lane_ids)
+        if region.xy is None and not region.shapes:
+            continue
+        if region.shapes:
+            found = list(network.find_lanelet_by_shapely_shape(state.position.shapely_object))
+        else:
+            found = [i for ids in network.find_lanelet_by_position([region.xy]) for i in ids]
+        found_ids = [str(i) for i in found if str(i) in road.lanes]
+        if not found_ids:
+            probe = region.xy if region.xy is not None else np.mean(np.concatenate(region.shapes), axis=0)
+            lane_id, dist = road.nearest_lane(probe)
+            if dist <= GOAL_LANE_SEARCH_M:
+                found_ids = [lane_id]
+        routing.extend(found_ids)
+    lane_goals = sorted({i for r in regions for i in r.lane_ids})
+    times = [r.steps for r in regions if r.steps is not None]
+    speeds = [r.speed for r in regions if r.speed is not None]
+    headings = [r.heading for r in regions if r.heading is not None]
+    hull = GoalRegion(
+        lane_ids=tuple(lane_goals), xy=next((r.xy for r in regions if r.xy is not None), None),
+        shapes=tuple(p for r in regions for p in r.shapes),
+        steps=(min(t[0] for t in times), max(t[1] for t in times)) if times else None,
+        speed=(min(v[0] for v in speeds), max(v[1] for v in speeds)) if speeds else None,
+        heading=(min(h[0] for h in headings), max(h[1] for h in headings)) if headings else None,
+        alternatives=tuple(regions) if len(regions) > 1 else (),
+    )
+    kinds = sorted({"lanelets" if r.lane_ids else "shape" if r.shapes else "point" if r.xy is not None else
+                    "time_only" if r.steps is not None else "state_only" for r in regions})
+    meta = {
+        "kind": kinds[0] if len(kinds) == 1 else "+".join(kinds),
+        "states": len(regions),
+        "lanelets": lane_goals,
+        "time_step": None if hull.steps is None else list(hull.steps),
+        "velocity": None if hull.speed is None else list(hull.speed),
+        "orientation": None if hull.heading is None else list(hull.heading),
+    }
     start, _ = road.nearest_lane(centre, heading=heading)
-    if not has_position:
-        horizon_s = 0.1 * meta["time_step"][1] if times is not None else 0.0
-        lane_ids = tuple(road.follow(start, speed * horizon_s + TIME_ONLY_ROUTE_MARGIN))
-        meta["kind"] = "time_only"
-        return Route(lane_ids=lane_ids, goal_xy=None), meta, region
-    lane_ids = route_to_goal(road, start, [g for g in goal_lanes if g in road.lanes])
+    if not routing:
+        last = hull.steps[1] if hull.steps is not None else last_step
+        lane_ids = tuple(road.follow(start, speed * DT * last + TIME_ONLY_ROUTE_MARGIN))
+        return Route(lane_ids=lane_ids, goal_xy=None), meta, hull
+    lane_ids = route_to_goal(road, start, [g for g in dict.fromkeys(routing) if g in road.lanes])
     if lane_ids is None:
         raise CommonRoadImportError(
-            path, f"no lane reaches the goal lanelets {meta['lanelets']} from the ego's lanelet {start}"
+            path, f"no lane reaches the goal lanelets {sorted(set(routing))} from the ego's lanelet {start}"
         )
-    meta["kind"] = "lanelets"
-    return Route(lane_ids=lane_ids, goal_xy=road.lanes[lane_ids[-1]].centerline[-1].copy()), meta, region
+    goal_xy = hull.xy if hull.xy is not None else road.lanes[lane_ids[-1]].centerline[-1].copy()
+    return Route(lane_ids=lane_ids, goal_xy=np.asarray(goal_xy, float)), meta, hull
+
+
+_SIGNAL_STATES = {"RED": "red", "RED_YELLOW": "red", "YELLOW": "amber", "GREEN": "green", "INACTIVE": "unknown"}
+"""CommonRoad ``TrafficLightState`` -> scene signal state (red-amber means green follows, but not yet: red, as
+SUMO's ``u``)."""
+_RESTRICTIVE = ("red", "amber", "unknown", "green")
+"""Where several lights stop the way into one lane, the scene keeps the most restrictive state."""
+_DIRECTIONS = {"ALL": ("left", "straight", "right"), "LEFT": ("left",), "STRAIGHT": ("straight",),
+               "RIGHT": ("right",), "LEFT_STRAIGHT": ("left", "straight"), "STRAIGHT_RIGHT": ("straight", "right"),
+               "LEFT_RIGHT": ("left", "right")}
+
+
+def _signals(scenario, road: RoadMap, last_step: int, ratio: float) -> tuple[tuple[SignalState, ...], ...]:
+    """The signal states of every 0.1 s step ``0 .. last_step`` (empty without traffic lights).
+
+    A light on lanelet L controls the entry into L's successors (the junction lanelets, the scene format's
+    controlled lanes), those of its direction where L is an intersection incoming with outgoing lanelets per
+    direction; the stop line is L's stop line where it has one, else the end of L's centreline. The state at scene
+    step j is the light's cycle at file step floor(j / ratio); an inactive light is ``unknown``."""
+    network = scenario.lanelet_network
+    lights = {tl.traffic_light_id: tl for tl in network.traffic_lights}
+    if not lights:
+        return ()
+    by_direction: dict[int, dict[str, set]] = {}
+    for intersection in network.intersections:
+        for incoming in intersection.incomings:
+            out = {"left": set(incoming.outgoing_left or ()), "straight": set(incoming.outgoing_straight or ()),
+                   "right": set(incoming.outgoing_right or ())}
+            for lanelet_id in incoming.incoming_lanelets:
+                by_direction[lanelet_id] = out
+    links: list[tuple[str, int, tuple[float, float], float]] = []  # controlled lane, light, stop xy, heading
+    for ll in network.lanelets:
+        if str(ll.lanelet_id) not in road.lanes:
+            continue
+        lane = road.lanes[str(ll.lanelet_id)]
+        if ll.stop_line is not None and ll.stop_line.start is not None and ll.stop_line.end is not None:
+            stop = 0.5 * (np.asarray(ll.stop_line.start, float)[:2] + np.asarray(ll.stop_line.end, float)[:2])
+        else:
+            stop = lane.centerline[-1]
+        tangent = lane.centerline[-1] - lane.centerline[-2]
+        stop_heading = float(wrap_angle(np.arctan2(tangent[1], tangent[0])))
+        for light_id in ll.traffic_lights:
+            light = lights.get(light_id)
+            if light is None:
+                continue
+            successors = set(ll.successor)
+            if ll.lanelet_id in by_direction and light.direction is not None:
+                ways = by_direction[ll.lanelet_id]
+                allowed = set().union(*(ways[w] for w in _DIRECTIONS.get(light.direction.name, ("left", "straight",
+                                                                                                   "right"))))
+                if allowed & successors:
+                    successors &= allowed
+            for succ in sorted(successors):
+                if str(succ) in road.lanes:
+                    links.append((str(succ), light_id, (float(stop[0]), float(stop[1])), stop_heading))
+    out = []
+    for j in range(last_step + 1):
+        file_step = int(np.floor(j / ratio + 1e-9))
+        states: dict[str, SignalState] = {}
+        for lane_id, light_id, stop_xy, stop_heading in links:
+            light = lights[light_id]
+            state = "unknown" if not light.active else _SIGNAL_STATES.get(
+                light.get_state_at_time_step(file_step).name, "unknown")
+            old = states.get(lane_id)
+            if old is None or _RESTRICTIVE.index(state) < _RESTRICTIVE.index(old.state):
+                states[lane_id] = SignalState(lane_id, state, stop_xy, stop_heading)
+        out.append(tuple(states[k] for k in sorted(states)))
+    return tuple(out)

@@ -29,7 +29,7 @@ from interact.core.dynamics import STATE_DIM, StateIndex, center_xy, state_from_
 from interact.core.geometry import interpolate_polyline, project_to_polyline, wrap_angle
 from interact.core.roadmap import RoadMap
 from interact.core.timing import DT
-from interact.core.types import Agents, Route, VehicleParams
+from interact.core.types import Agents, Route, SignalState, VehicleParams
 from interact.io import EgoTrack, GoalRegion, ImportedScene
 from interact.planning.result import Planner
 from interact.sim.engine import (
@@ -56,7 +56,8 @@ class Replay:
     number of ``steps`` to run (rows ``start_step .. start_step + steps`` must exist), the progress reference
     ``expert`` (M+1, 7) rear-axle states from the start, the ``goal`` region in recording steps (None: none
     reported), the kind of reference (``expert_kind``, into ``RunLog.metadata['expert']``) and the run's ids.
-    ``finish``: a SUMO scenario's goal, at which the run ends early as ``closed_loop`` does (None: no early end)."""
+    ``finish``: a SUMO scenario's goal, at which the run ends early as ``closed_loop`` does (None: no early end).
+    ``signals``: the traffic-signal states of each recording row (``ImportedScene.signals``; empty: none)."""
 
     road: RoadMap
     route: Route
@@ -72,6 +73,7 @@ class Replay:
     seed: int = 0
     metadata: dict[str, Any] = field(default_factory=dict)
     finish: Goal | None = None
+    signals: tuple[tuple[SignalState, ...], ...] = ()
 
     def __post_init__(self):
         rows = self.agents.x.shape[0]
@@ -120,7 +122,8 @@ def goal_reference(road: RoadMap, route: Route, vehicle: VehicleParams, start: n
     measures progress against the distance to the goal region.
 
     The goal region begins at the start of the first route lane among ``goal.lane_ids``, else at the projection
-    of ``goal.xy``; a goal that is only a time interval is as far as the ego's start speed carries it in
+    of ``goal.xy``, else at the first projection of the first goal shape's vertices; a goal
+    that is only a time interval is as far as the ego's start speed carries it in
     ``steps`` DT. A region already reached (behind the ego's centre) makes the reference distance 0.
     """
     xy, s = road.chain_polyline(route.lane_ids)
@@ -130,6 +133,8 @@ def goal_reference(road: RoadMap, route: Route, vehicle: VehicleParams, start: n
         s_goal = float(project_to_polyline(road.lanes[on_route[0]].centerline[:1], xy, s)[0][0])
     elif goal.xy is not None:
         s_goal = float(project_to_polyline(np.asarray(goal.xy, float)[None], xy, s)[0][0])
+    elif goal.shapes:  # where the route comes nearest to the first shape's vertices
+        s_goal = float(np.min(project_to_polyline(np.asarray(goal.shapes[0], float), xy, s)[0]))
     else:
         s_goal = min(s_ego + max(float(start[StateIndex.SPEED]), 0.0) * steps * DT, float(s[-1]))
     (cx, cy), heading = interpolate_polyline(xy, s, np.array(max(s_goal, s_ego)))
@@ -157,19 +162,23 @@ def replay_from_import(imported: ImportedScene, scenario_id: str = "", max_steps
         kind = "goal_region"
     return Replay(scene.map, scene.route, scene.vehicle, start, tracks_from_agents(imported.recorded), start_step,
                   steps, expert, kind, imported.goal, scenario_id or str(scene.metadata.get("name", "")),
-                  metadata={k: scene.metadata[k] for k in ("source", "name", "file") if k in scene.metadata})
+                  metadata={k: scene.metadata[k] for k in ("source", "name", "file") if k in scene.metadata},
+                  signals=imported.signals)
 
 
 # ---------------------------------------------------------------------------------------------- runs
 def _goal_document(goal: GoalRegion, start_step: int) -> dict[str, Any]:
-    """``RunLog.metadata['goal']``: the goal region with its steps counted from the log's step 0."""
+    """``RunLog.metadata['goal']``: the goal region with its steps counted from the log's step 0; ``any_of``: its
+    alternatives (each such a document, the goal is reached when one is), empty for a single region."""
     return {
         "lane_ids": list(goal.lane_ids),
         "xy": None if goal.xy is None else np.asarray(goal.xy, float).tolist(),
         "radius_m": float(goal.radius),
+        "shapes": [np.asarray(p, float).tolist() for p in goal.shapes],
         "steps": None if goal.steps is None else [goal.steps[0] - start_step, goal.steps[1] - start_step],
         "speed": None if goal.speed is None else list(goal.speed),
         "heading": None if goal.heading is None else list(goal.heading),
+        "any_of": [_goal_document(g, start_step) for g in goal.alternatives],
     }
 
 
@@ -191,7 +200,7 @@ def log_replay(replay: Replay, planner: Planner, lqr: LQRConfig | None = None) -
         t0 = time.perf_counter()
         step = replay.start_step + t
         history.push(frame(replay.agents, step))
-        state = driver.step(state, history.agents(), step)
+        state = driver.step(state, history.agents(), step, replay.signals[step] if replay.signals else ())
         driver.lap(t0)
         states.append(state)
         if replay.finish is not None and replay.finish.reached(state, replay.vehicle):
@@ -237,13 +246,36 @@ def goal_reached(log: RunLog) -> MetricResult | None:
     doc = log.metadata.get("goal")
     if doc is None:
         return None
+    ok = _goal_steps(log, doc)
+    first = int(np.argmax(ok)) if ok.any() else None
+    return MetricResult(float(ok.any()), {"first_step": first})
+
+
+def _inside(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """(N,) bool: whether each point (N, 2) lies inside the polygon (V, 2) (even-odd rule, one crossing test per
+    edge)."""
+    x, y = points[:, :1], points[:, 1:]
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    crosses = (a[:, 1] > y) != (b[:, 1] > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    return np.count_nonzero(crosses & (x < x_cross), axis=1) % 2 == 1
+
+
+def _goal_steps(log: RunLog, doc: dict[str, Any]) -> np.ndarray:
+    """(N+1,) bool: the steps of ``log`` at which the goal document ``doc`` (``_goal_document``) holds."""
     ego = log.ego
+    if doc.get("any_of"):
+        return np.any([_goal_steps(log, alternative) for alternative in doc["any_of"]], axis=0)
     ok = np.ones(len(ego), dtype=bool)
     if doc["lane_ids"]:
         index = [log.map.lane_index[i] for i in doc["lane_ids"] if i in log.map.lane_index]
         ok &= np.isin(log.map.lanes_at(center_xy(ego, log.vehicle)), index).any(axis=-1)
     if doc["xy"] is not None:
         ok &= np.hypot(*(ego[:, :2] - np.asarray(doc["xy"], float)).T) <= doc["radius_m"]
+    if doc.get("shapes"):
+        centre = center_xy(ego, log.vehicle)
+        ok &= np.any([_inside(centre, np.asarray(p, float)) for p in doc["shapes"]], axis=0)
     if doc["steps"] is not None:
         t = np.arange(len(ego))
         ok &= (t >= doc["steps"][0]) & (t <= doc["steps"][1])
@@ -254,5 +286,4 @@ def goal_reached(log: RunLog) -> MetricResult | None:
         lo, hi = doc["heading"]
         if hi - lo < 2.0 * np.pi:  # an interval of a full turn or more holds every heading
             ok &= np.mod(ego[:, StateIndex.HEADING] - lo, 2.0 * np.pi) <= np.mod(hi - lo, 2.0 * np.pi)
-    first = int(np.argmax(ok)) if ok.any() else None
-    return MetricResult(float(ok.any()), {"first_step": first})
+    return ok
