@@ -408,12 +408,20 @@ def _cmd_scenarios_export(args) -> int:
 
 
 def _cmd_import(args) -> int:
-    """``interact import commonroad|av2 PATH -o SCENE``: the recording's scene at its current step, as a scene
+    """``interact import commonroad|av2|womd PATH -o SCENE``: the recording's scene at its current step, as a scene
     file; a bad recording raises ``SceneImportError`` (exit 2)."""
     path = Path(args.path)
+    if args.source == "womd":  # FILE.tfrecord[:INDEX]
+        from interact.io.womd import split_index
+
+        path, index = split_index(args.path)
     if not path.exists():
         return _usage_error(f"import {args.source}: {path} does not exist")
-    if args.source == "commonroad":
+    if args.source == "womd":
+        from interact.io.womd import import_womd
+
+        imported = import_womd(path, index, current_step=args.step)
+    elif args.source == "commonroad":
         if path.is_dir():
             found = sorted(p.name for p in path.glob("*.xml"))
             shown = ", ".join(found[:5]) + (", ..." if len(found) > 5 else "")
@@ -640,7 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = command("bench", "closed-loop SUMO benchmark of planners on scenario suites")
     p.add_argument("--suite", required=True, help="suite name(s), comma separated (`interact scenarios list`; "
-                   "commonroad:DIR / av2:DIR replay recordings)")
+                   "commonroad:DIR / av2:DIR / womd:DIR replay recordings)")
     p.add_argument("--planner", required=True,
                    help=f"planner name(s), comma separated ({', '.join(BENCH_PLANNERS)}; {SUMO_DRIVER}: SUMO's driver)")
     p.add_argument("--predictor", choices=PREDICTORS, default="cv", help="INTERACT's predictor (see `plan`)")
@@ -670,12 +678,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.set_defaults(func=_cmd_compare)
 
-    p = command("import", "import a recorded scene (CommonRoad XML, Argoverse 2) to a scene file")
-    p.add_argument("source", choices=("commonroad", "av2"), help="the recording's format")
-    p.add_argument("path", help="CommonRoad: the .xml file; av2: the scenario folder (scenario_*.parquet + map JSON)")
+    p = command("import", "import a recorded scene (CommonRoad, Argoverse 2, Waymo Open Motion) to a scene file")
+    p.add_argument("source", choices=("commonroad", "av2", "womd"), help="the recording's format")
+    p.add_argument("path", help="CommonRoad: the .xml / .pb file; av2: the scenario folder (scenario_*.parquet + map "
+                                "JSON); womd: FILE.tfrecord[:INDEX] (record INDEX, default 0)")
     p.add_argument("-o", "--out", required=True, help="scene file to write (.json; docs/scene-format.md)")
     p.add_argument("--step", type=int, default=None,
-                   help="the scene's current recording step (default: the planning problem's / AV2's step 49)")
+                   help="the scene's current recording step (default: the planning problem's / AV2's step 49 / "
+                        "WOMD's current_time_index)")
     p.set_defaults(func=_cmd_import)
 
     p = command("scenarios", "list the benchmark's scenarios or export one's first frame as a scene")

@@ -75,9 +75,9 @@ REACTIVE, NONREACTIVE = "reactive", "nonreactive"
 MODES = (REACTIVE, NONREACTIVE)
 """Agent modes (``run_benchmark``'s ``mode``): SUMO's drivers react to the ego (closed_loop), or every agent
 replays the expert run (``interact.sim.replay.nonreactive_loop``). Recorded suites always replay their log."""
-RECORDED_KINDS = ("commonroad", "av2")
-"""Recorded suites ``KIND:DIR`` (``recorded_scenarios``): each CommonRoad XML file / AV2 scenario folder in DIR
-is one scenario, run in log replay (``interact.sim.replay``)."""
+RECORDED_KINDS = ("commonroad", "av2", "womd")
+"""Recorded suites ``KIND:DIR`` (``recorded_scenarios``): each CommonRoad .xml / .pb file, AV2 scenario folder or
+WOMD TFRecord record in DIR is one scenario, run in log replay (``interact.sim.replay``)."""
 
 IDENTITY_COLUMNS = ("scenario_id", "suite", "type", "density", "behaviour", "seed", "planner", "mode")
 """The columns that name a row; the remaining columns are metrics, measurements (``timing_*``, ``overhead_*``,
@@ -168,10 +168,15 @@ def _replay_log(task: Task, planner: Planner):
     """The log-replay ``RunLog`` of a recorded suite's task."""
     from interact.sim.replay import log_replay, replay_from_import
 
-    if task.suite.partition(":")[0] == "commonroad":
+    kind = task.suite.partition(":")[0]
+    if kind == "commonroad":
         from interact.io.commonroad import import_commonroad
 
         imported = import_commonroad(task.recording)
+    elif kind == "womd":
+        from interact.io.womd import import_womd
+
+        imported = import_womd(task.recording)
     else:
         from interact.io.av2 import import_av2
 
@@ -487,8 +492,10 @@ def _run_pool(tasks: list[Task], workers: int, done: Callable[[dict[str, Any]], 
 
 def recorded_scenarios(suite: str) -> list[tuple[str, Path]]:
     """The (scenario id, path) of each scenario of a recorded suite ``KIND:DIR`` (``RECORDED_KINDS``), by id:
-    ``commonroad:DIR`` every ``*.xml`` in DIR (id: the file's stem), ``av2:DIR`` every folder in DIR holding a
-    ``scenario_*.parquet`` (id: the folder's name; DIR itself if it is one). ``ValueError`` if there are none."""
+    ``commonroad:DIR`` every ``*.xml`` / ``*.pb`` in DIR (id: the XML's stem, the .pb's name), ``av2:DIR`` every
+    folder in DIR holding a ``scenario_*.parquet`` (id: the folder's name; DIR itself if it is one), ``womd:DIR`` every
+    record of every ``*.tfrecord`` in DIR (id: the file's stem, ``-INDEX`` where it holds several).
+    ``ValueError`` if there are none."""
     kind, _, folder = suite.partition(":")
     if kind not in RECORDED_KINDS or not folder:
         raise ValueError(f"unknown suite {suite!r} (known: {', '.join(SUITES)}, "
@@ -496,14 +503,23 @@ def recorded_scenarios(suite: str) -> list[tuple[str, Path]]:
     root = Path(folder)
     if not root.is_dir():
         raise ValueError(f"suite {suite!r}: {root} is not a directory")
-    if kind == "commonroad":
-        found = [(path.stem, path) for path in root.glob("*.xml")]
+    if kind == "commonroad":  # a .pb beside its .xml twin gets its own id
+        found = [(path.stem if path.suffix == ".xml" else path.name, path)
+                 for path in [*root.glob("*.xml"), *root.glob("*.pb")]]
+    elif kind == "womd":  # one scenario per record: FILE.tfrecord:INDEX
+        from interact.io.womd import read_records
+
+        found = []
+        for path in root.glob("*.tfrecord*"):
+            count = len(read_records(path))
+            found += [(path.stem if count == 1 else f"{path.stem}-{i}", Path(f"{path}:{i}")) for i in range(count)]
     else:
         dirs = [root] if any(root.glob("scenario_*.parquet")) else [
             d for d in root.iterdir() if d.is_dir() and any(d.glob("scenario_*.parquet"))]
         found = [(d.name, d) for d in dirs]
     if not found:
-        what = "*.xml files" if kind == "commonroad" else "scenario folders (with a scenario_*.parquet)"
+        what = {"commonroad": "*.xml / *.pb files", "womd": "*.tfrecord files"}.get(
+            kind, "scenario folders (with a scenario_*.parquet)")
         raise ValueError(f"suite {suite!r}: no {what} in {root}")
     return sorted(found)
 
