@@ -19,6 +19,7 @@ Kept free of heavy imports (numpy, torch, the planners): every command, ``--help
 from __future__ import annotations
 
 import math
+import os
 import shlex
 import sys
 import traceback
@@ -95,6 +96,10 @@ def guarded(run: Callable[[], int], argv: Sequence[str], debug: bool = False) ->
         else:
             print("\ninterrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:  # the reader of our stdout went away (``interact scenarios list | head``): not an error
+        # Python would report the pipe again when it flushes stdout at exit; point stdout at /dev/null instead.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except UserError as exc:
         if debug:
             traceback.print_exc()
