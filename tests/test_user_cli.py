@@ -129,8 +129,9 @@ def test_readme_examples_parse_and_the_quick_ones_run(tmp_path, monkeypatch, cap
 
 
 def test_output_piped_into_a_reader_that_stops_early_is_not_an_error():
-    """``interact scenarios list | head -1``: the reader closes the pipe; no error line, exit 0."""
-    pipe = subprocess.run(f"{shlex.quote(sys.executable)} -m interact.cli scenarios list | head -1", shell=True,
-                          capture_output=True, text=True, timeout=120)
+    """``interact scenarios list | true``: the reader closes the pipe before reading; no error line, exit 0."""
+    pipe = subprocess.run(f"{shlex.quote(sys.executable)} -m interact.cli scenarios list | true; "
+                          f"{shlex.quote(sys.executable)} -m interact.cli scenarios list | head -1",
+                          shell=True, capture_output=True, text=True, timeout=120)
     assert pipe.stdout.startswith("suite")
     assert "error" not in pipe.stderr.lower(), pipe.stderr
