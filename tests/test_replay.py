@@ -96,14 +96,20 @@ def test_runs_to_the_end_of_the_recording(pdm_logs):
     _, imported, replay, log, scenes = pdm_logs
     last = imported.recorded.x.shape[1] - 1
     assert imported.scene.timestep + replay.steps == last  # CommonRoad: 31-60 steps; AV2: 49 -> 109
-    assert [s.timestep for s in scenes] == list(range(imported.scene.timestep, last))
+    # The planner's clock is the run's (as in closed_loop): timestep 0 is where the metrics' filters start.
+    assert [s.timestep for s in scenes] == list(range(last - imported.scene.timestep))
 
 
 def test_planner_sees_the_imported_scene_first(pdm_logs):
     _, imported, _, log, scenes = pdm_logs
     first, scene = scenes[0], imported.scene
-    assert first.ego == scene.ego and first.route is scene.route and first.map is scene.map
-    np.testing.assert_array_equal(log.ego[0], state_from_ego(scene.ego))
+    assert first.route is scene.route and first.map is scene.map
+    np.testing.assert_array_equal(log.ego[0], state_from_ego(first.ego))
+    if imported.ego is None:  # CommonRoad: the planning problem's initial state
+        assert first.ego == scene.ego
+    else:  # the logged state at the start (log_replay's start test: the same pose, derivatives of the log)
+        np.testing.assert_array_equal(log.ego[0], log.expert[0])
+        assert (first.ego.x, first.ego.y, first.ego.speed) == (scene.ego.x, scene.ego.y, scene.ego.speed)
     now = scene.agents.valid[:, -1]  # the planner's agents are those observed now, with 2 s of history
     assert first.agents.ids == tuple(np.asarray(scene.agents.ids)[now])
     width = scene.agents.history_len
@@ -257,7 +263,7 @@ def test_bench_recorded_suite_errors(tmp_path):
         recorded_scenarios(f"lidar:{tmp_path}")
     with pytest.raises(ValueError, match="is not a directory"):
         recorded_scenarios(f"commonroad:{tmp_path / 'missing'}")
-    with pytest.raises(ValueError, match=r"no \*.xml files in"):
+    with pytest.raises(ValueError, match=r"no \*.xml / \*.pb files in"):
         recorded_scenarios(f"commonroad:{tmp_path}")
     with pytest.raises(ValueError, match="no scenario folders"):
         recorded_scenarios(f"av2:{tmp_path}")

@@ -29,7 +29,7 @@ from interact.core.dynamics import STATE_DIM, StateIndex, center_xy, state_from_
 from interact.core.geometry import interpolate_polyline, project_to_polyline, wrap_angle
 from interact.core.roadmap import RoadMap
 from interact.core.timing import DT
-from interact.core.types import Agents, Route, SignalState, VehicleParams
+from interact.core.types import Agents, AgentType, Route, SignalState, VehicleParams
 from interact.io import EgoTrack, GoalRegion, ImportedScene
 from interact.planning.result import Planner
 from interact.sim.engine import (
@@ -47,6 +47,22 @@ from interact.sim.metrics import MetricResult
 
 NONREACTIVE = "nonreactive"
 """``RunLog.metadata['mode']`` of a replayed run (``closed_loop`` writes ``reactive``)."""
+REACTIVE = "reactive"
+"""``RunLog.metadata['mode']`` of a replay whose vehicles react to the ego (``ReactiveConfig``)."""
+LOG_PLANNER = "log"
+"""The benchmark's planner name of the recorded ego itself (``expert_replay``)."""
+STEERING_MIN_SPEED = 0.5
+"""[m/s] below it a recorded ego's steering angle is taken as 0 (``recorded_ego_states``): the yaw rate of a
+creeping car is mostly heading noise."""
+OFF_LOG_M = 1.0
+"""[m] the ego counts as off its logged path at a step where its rear axle is farther than this from the recorded
+ego's at the same step (``blind_collisions``): a recorded agent reacted to where the logged ego was then, and
+1 m is about the error of the recordings' own boxes."""
+
+
+class NoRecordedEgo(ValueError):
+    """A recording without a recorded ego (CommonRoad: only the planning problem's initial state) has no expert
+    log to score (``expert_replay``)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -97,21 +113,33 @@ def frame(tracks: Tracks, step: int) -> AgentBoxes:
                       tracks.vy[step, cols], types=tracks.types[cols])
 
 
-def recorded_ego_states(track: EgoTrack, first: int, last: int) -> np.ndarray:
+def recorded_ego_states(track: EgoTrack, first: int, last: int, vehicle: VehicleParams | None = None) -> np.ndarray:
     """The recorded ego's observed steps ``first .. last`` as rear-axle states (M+1, 7): acceleration and yaw rate
-    by central differences of the recorded speed and heading (the recording has neither), steering angle 0."""
-    rows = np.arange(first, last + 1)
-    rows = rows[track.valid[rows]]
+    by central differences of the recorded speed and heading (the recording has neither), steering angle from the
+    yaw rate through the kinematic bicycle, tan(delta) = L omega / v (``vehicle``'s wheel base; 0 without one or
+    below 0.5 m/s, where the yaw rate says nothing about the steering).
+
+    The differences are taken over the whole recorded track and then cut to ``first .. last``: cut first, the row
+    at ``first`` would get a one-sided difference that ignores the ego's history before it (a jump in acceleration
+    that nuPlan's comfort filters read as jerk at the run's start)."""
+    rows = np.flatnonzero(track.valid)
     heading = np.unwrap(track.heading[rows])
     times = rows * DT
     many = len(rows) > 1
     accel = np.gradient(track.speed[rows], times) if many else np.zeros(len(rows))
     yaw_rate = np.gradient(heading, times) if many else np.zeros(len(rows))
-    states = np.zeros((len(rows), STATE_DIM))
-    states[:, StateIndex.X], states[:, StateIndex.Y] = track.x[rows], track.y[rows]
-    states[:, StateIndex.HEADING] = wrap_angle(heading)
+    keep = (rows >= first) & (rows <= last)
+    states = np.zeros((int(keep.sum()), STATE_DIM))
+    states[:, StateIndex.X], states[:, StateIndex.Y] = track.x[rows[keep]], track.y[rows[keep]]
+    states[:, StateIndex.HEADING] = wrap_angle(heading[keep])
+    speed = track.speed[rows[keep]]
     states[:, StateIndex.SPEED], states[:, StateIndex.ACCEL], states[:, StateIndex.YAW_RATE] = (
-        track.speed[rows], accel, yaw_rate)
+        speed, accel[keep], yaw_rate[keep])
+    if vehicle is not None:
+        moving = np.abs(speed) >= STEERING_MIN_SPEED
+        steer = np.arctan(vehicle.wheel_base * yaw_rate[keep] / np.where(moving, speed, 1.0))
+        states[:, StateIndex.STEER] = np.where(moving, np.clip(steer, -vehicle.max_steering_angle,
+                                                                  vehicle.max_steering_angle), 0.0)
     return states
 
 
@@ -154,10 +182,14 @@ def replay_from_import(imported: ImportedScene, scenario_id: str = "", max_steps
     if imported.ego is not None:
         last = min(last, int(np.flatnonzero(imported.ego.valid)[-1]))
     steps = last - start_step if max_steps is None else min(last - start_step, max_steps)
-    start = state_from_ego(scene.ego)
     if imported.ego is not None:
-        expert, kind = recorded_ego_states(imported.ego, start_step, start_step + steps), "recorded_ego"
+        expert = recorded_ego_states(imported.ego, start_step, start_step + steps, scene.vehicle)
+        # The run starts from the logged state itself, as its expert row does: the scene's ego has the importer's
+        # acceleration (fitted over 0.5 s) and no yaw rate, a different state at the same instant whose jump to the
+        # next tracked one the comfort filters would read as the planner's jerk.
+        start, kind = expert[0].copy(), "recorded_ego"
     else:
+        start = state_from_ego(scene.ego)
         expert = goal_reference(scene.map, scene.route, scene.vehicle, start, imported.goal, steps)
         kind = "goal_region"
     return Replay(scene.map, scene.route, scene.vehicle, start, tracks_from_agents(imported.recorded), start_step,
@@ -182,42 +214,175 @@ def _goal_document(goal: GoalRegion, start_step: int) -> dict[str, Any]:
     }
 
 
-def log_replay(replay: Replay, planner: Planner, lqr: LQRConfig | None = None) -> RunLog:
+@dataclass(frozen=True)
+class ReactiveConfig:
+    """The reactive replay's agents (``log_replay(..., reactive=...)``): each vehicle and cyclist drives along its
+    own logged path (box centres of its recorded steps) and keeps to its logged progress, except that IDM's
+    interaction term brakes it for the ego when the ego's box is ahead on that path (within ``lookahead`` along it,
+    within half the two widths + ``lateral_margin`` across it):
+
+        a = a_max (1 - (s* / g)^2),  s* = s0 + v T + v (v - v_ego) / (2 sqrt(a_max b)),
+        v' = max(0, min(v_log', v + a DT)),
+
+    g the bumper-to-bumper gap along the path, v_ego the ego's speed along the agent's heading, v_log' the speed
+    that puts the agent back on its logged progress at the next step (held back, it catches up at most at
+    ``catch_up_accel``). An agent the ego never holds back replays its log exactly. Pedestrians, static objects and
+    agents that move less than ``min_path_m`` replay. IDM's parameters are Treiber's city values."""
+
+    max_accel: float = 1.5
+    """a_max [m/s^2]."""
+    comfortable_decel: float = 2.0
+    """b [m/s^2]."""
+    min_gap: float = 2.0
+    """s0 [m]."""
+    time_headway: float = 1.5
+    """T [s]."""
+    max_decel: float = 8.0
+    """[m/s^2] the hardest braking (a dry road's grip)."""
+    catch_up_accel: float = 3.0
+    """[m/s^2] an agent held back regains its logged progress at most this hard."""
+    lookahead: float = 60.0
+    """[m] along the agent's path."""
+    lateral_margin: float = 0.5
+    """[m]."""
+    min_path_m: float = 1.0
+    """[m] agents whose logged path is shorter replay."""
+
+
+class _ReactiveAgents:
+    """The reactive replay's agents over one run (``ReactiveConfig``). Mutable: ``tracks`` holds rows
+    ``start_step ..`` of the recording, overwritten step by step (``advance``) for the agents that react."""
+
+    def __init__(self, recorded: Tracks, start_step: int, vehicle: VehicleParams, config: ReactiveConfig):
+        self.config, self.vehicle, self.start_step = config, vehicle, start_step
+        arrays = {k: getattr(recorded, k).copy() for k in ("x", "y", "heading", "vx", "vy", "valid")}
+        self.tracks = Tracks(recorded.ids, recorded.types, recorded.length, recorded.width, **arrays)
+        self.paths: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        for a in range(recorded.num):
+            if recorded.types[a] not in (AgentType.VEHICLE, AgentType.CYCLIST):
+                continue
+            rows = np.flatnonzero(recorded.valid[:, a])
+            xy = np.stack([recorded.x[rows, a], recorded.y[rows, a]], axis=-1)
+            along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]) if len(rows) else xy[:, 0]
+            if len(rows) < 2 or along[-1] < config.min_path_m:
+                continue
+            # s_log per recording row (NaN where not recorded); the path's vertices where it moves on.
+            s_log = np.full(recorded.x.shape[0], np.nan)
+            s_log[rows] = along
+            vertex = np.concatenate([[True], np.diff(along) > 1e-6])
+            heading = np.unwrap(recorded.heading[rows, a])[vertex]
+            self.paths[a] = (xy[vertex], along[vertex], heading, s_log)
+        self.s = {a: float(path[3][start_step]) for a, path in self.paths.items()
+                  if np.isfinite(path[3][start_step])}
+        self.v = {a: float(recorded.speed[start_step, a]) for a in self.s}
+        self.held: set[str] = set()
+        """Ids of the agents that left their log at some step (braked for the ego)."""
+
+    def advance(self, row: int, ego: np.ndarray) -> None:
+        """Move the reacting agents from recording row ``row`` to ``row + 1``, the ego at rear-axle ``ego`` (7,)."""
+        cfg, tr = self.config, self.tracks
+        centre = center_xy(ego, self.vehicle)
+        for a, (xy, along, heading, s_log) in self.paths.items():
+            if not np.isfinite(s_log[row + 1]):
+                self.s.pop(a, None)  # the agent leaves the recording
+                continue
+            if a not in self.s or not np.isfinite(s_log[row]):  # (re-)appears: where its log has it
+                self.s[a], self.v[a] = float(s_log[row + 1]), float(tr.speed[row + 1, a])
+                continue
+            s, v = self.s[a], self.v[a]
+            v_log = (s_log[row + 1] - s) / DT
+            if s < s_log[row] - 1e-6:
+                v_log = min(v_log, v + cfg.catch_up_accel * DT)
+            v_next = v_log
+            s_ego, lateral = project_to_polyline(centre[None], xy, along)
+            ahead = float(s_ego[0]) - s
+            if 0.0 < ahead <= cfg.lookahead and abs(float(lateral[0])) <= (
+                    tr.width[a] + self.vehicle.width) / 2.0 + cfg.lateral_margin:
+                _, h = interpolate_polyline(xy, along, np.array(s))
+                v_ego = float(ego[StateIndex.SPEED]) * np.cos(float(ego[StateIndex.HEADING]) - float(h))
+                gap = max(ahead - (tr.length[a] + self.vehicle.length) / 2.0, 0.1)
+                s_star = cfg.min_gap + max(0.0, v * cfg.time_headway + v * (v - v_ego) / (
+                    2.0 * np.sqrt(cfg.max_accel * cfg.comfortable_decel)))
+                accel = max(cfg.max_accel * (1.0 - (s_star / gap) ** 2), -cfg.max_decel)
+                v_next = min(v_log, v + accel * DT)
+            v_next = max(0.0, v_next)
+            self.s[a], self.v[a] = s + v_next * DT, v_next
+            if abs(self.s[a] - s_log[row + 1]) > 1e-6:  # off its log: placed on its path (else the log's row)
+                self.held.add(tr.ids[a])
+                (x, y), h = interpolate_polyline(xy, along, np.array(self.s[a]))
+                h = float(np.interp(self.s[a], along, heading))
+                tr.x[row + 1, a], tr.y[row + 1, a], tr.heading[row + 1, a] = x, y, wrap_angle(h)
+                tr.vx[row + 1, a], tr.vy[row + 1, a] = v_next * np.cos(h), v_next * np.sin(h)
+
+
+def log_replay(replay: Replay, planner: Planner, lqr: LQRConfig | None = None,
+               reactive: ReactiveConfig | None = None) -> RunLog:
     """Drive ``planner`` through ``replay`` (module docstring) -> ``RunLog`` of ``replay.steps + 1`` steps.
 
     The agents' history before the start is the recording's (up to ``HISTORY_STEPS``); the run ends early at
-    ``replay.finish``. ``metadata``: the ``PlannerDriver`` fields (mode ``nonreactive``), the recording's own
-    metadata, ``start_step``, where the replay has a goal region ``goal`` (``goal_reached`` reads it) and where it
-    has a ``finish`` the steps at which ego and expert reach it (``goal_metadata``, as ``closed_loop``).
+    ``replay.finish``. ``reactive``: the vehicles brake for the ego (``ReactiveConfig``; mode ``reactive``), else
+    they replay blindly (mode ``nonreactive``). The planner's scene has timestep ``t``, the run's step (as in
+    ``closed_loop``): a planner that judges comfort over its own past (INTERACT) takes timestep 0 as the start of
+    the run, which is where the comfort metric's filters start. ``metadata``: the ``PlannerDriver`` fields, the
+    recording's own metadata, ``start_step``, where the replay has a goal region ``goal`` (``goal_reached`` reads
+    it), where it has a ``finish`` the steps at which ego and expert reach it (``goal_metadata``, as
+    ``closed_loop``), and in a reactive run ``reacted``: the ids of the agents that left their log.
     """
     driver = PlannerDriver(planner, replay.road, replay.route, replay.vehicle, lqr)
+    agents = None if reactive is None else _ReactiveAgents(replay.agents, replay.start_step, replay.vehicle, reactive)
+    recorded = replay.agents if agents is None else agents.tracks
     history = AgentHistory()
     for row in range(max(0, replay.start_step - HISTORY_STEPS + 1), replay.start_step):
-        history.push(frame(replay.agents, row))
+        history.push(frame(recorded, row))
     state = np.asarray(replay.start, float).copy()
     states = [state]
     for t in range(replay.steps):
         t0 = time.perf_counter()
         step = replay.start_step + t
-        history.push(frame(replay.agents, step))
-        state = driver.step(state, history.agents(), step, replay.signals[step] if replay.signals else ())
+        history.push(frame(recorded, step))
+        signals = replay.signals[step] if replay.signals else ()
+        if agents is not None:  # they react to the ego now, which the planner has seen
+            agents.advance(step, state)
+        state = driver.step(state, history.agents(), t, signals)
         driver.lap(t0)
         states.append(state)
         if replay.finish is not None and replay.finish.reached(state, replay.vehicle):
             break
-    rows = slice(replay.start_step, replay.start_step + len(states))
-    tr = replay.agents
-    tracks = Tracks(tr.ids, tr.types, tr.length, tr.width,
-                    *(getattr(tr, k)[rows] for k in ("x", "y", "heading", "vx", "vy", "valid")))
-    metadata = {**driver.metadata(replay.expert_kind, mode=NONREACTIVE), **replay.metadata,
-                "start_step": replay.start_step}
-    ego = np.array(states)
+    metadata = {**driver.metadata(replay.expert_kind, mode=NONREACTIVE if agents is None else REACTIVE),
+                **replay.metadata, "start_step": replay.start_step}
+    if agents is not None:
+        metadata["reacted"] = sorted(agents.held)
+    return _run_log(replay, np.array(states), recorded, metadata, driver.plan_xy(len(states)))
+
+
+def expert_replay(replay: Replay) -> RunLog:
+    """The recorded ego itself as a run (``LOG_PLANNER``): its logged states, not tracked by any controller, among
+    the recorded agents; what a planner's run on the same recording is measured against. ``NoRecordedEgo`` for a
+    recording without one (``expert_kind`` other than ``recorded_ego``) and ``ValueError`` where the recorded ego
+    has gaps in the run."""
+    if replay.expert_kind != "recorded_ego":
+        raise NoRecordedEgo(f"no recorded ego to score (its progress reference is {replay.expert_kind!r}; a "
+                            "CommonRoad planning problem records only the ego's initial state)")
+    if len(replay.expert) != replay.steps + 1:
+        raise ValueError(f"the recorded ego has {len(replay.expert)} of the run's {replay.steps + 1} steps")
+    metadata = {"expert": replay.expert_kind, "mode": NONREACTIVE, "planner": LOG_PLANNER, "fallbacks": 0,
+                "emergency_brakes": 0, **replay.metadata, "start_step": replay.start_step}
+    return _run_log(replay, np.array(replay.expert, float), replay.agents, metadata, None)
+
+
+def _run_log(replay: Replay, ego: np.ndarray, recorded: Tracks, metadata: dict[str, Any],
+             plan_xy: np.ndarray | None) -> RunLog:
+    """The ``RunLog`` of a replay whose ego took the states ``ego`` (N+1, 7) among the recording rows ``recorded``
+    from ``replay.start_step``."""
+    rows = slice(replay.start_step, replay.start_step + len(ego))
+    tracks = Tracks(recorded.ids, recorded.types, recorded.length, recorded.width,
+                    *(getattr(recorded, k)[rows] for k in ("x", "y", "heading", "vx", "vy", "valid")))
     if replay.goal is not None:
         metadata["goal"] = _goal_document(replay.goal, replay.start_step)
     if replay.finish is not None:
         metadata.update(goal_metadata(replay.finish, ego, replay.expert, replay.vehicle))
     return RunLog(replay.road, replay.route, ego, tracks, replay.expert, replay.vehicle, replay.scenario_id,
-                  replay.seed, metadata, plan_xy=driver.plan_xy(len(ego)))
+                  replay.seed, metadata, plan_xy=plan_xy)
 
 
 def nonreactive_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None = None) -> RunLog:
@@ -232,6 +397,49 @@ def nonreactive_loop(run: ScenarioRun, planner: Planner, lqr: LQRConfig | None =
                     min(run.steps, expert.num_steps - 1), expert.ego, "sumo_driver", scenario_id=run.scenario_id,
                     seed=run.seed, finish=run.goal(expert.map))
     return log_replay(replay, planner, lqr)
+
+
+# ---------------------------------------------------------------------------------------------- caveat
+@dataclass(frozen=True)
+class BlindCollisions:
+    """nuPlan's non-reactive caveat on one run's collisions (``blind_collisions``): ``collisions`` agents the ego
+    touched; ``blind`` of them at a step where the agent replayed its log blindly while the ego was off its logged
+    path, ``blind_at_fault`` of those counted at fault; ``events`` each such collision (track id, step, type, at
+    fault, the ego's distance from its logged position [m], None without a logged ego)."""
+
+    collisions: int
+    blind: int
+    blind_at_fault: int
+    events: tuple[dict[str, Any], ...]
+
+
+def blind_collisions(log: RunLog) -> BlindCollisions | None:
+    """Which of ``log``'s collisions (``no_ego_at_fault_collisions``) the replay's blindness may have made: the
+    agent replays its recording (every agent of a non-reactive run; in a reactive replay those that do not react,
+    ``ReactiveConfig``) while the ego is more than ``OFF_LOG_M`` from where the recorded ego was at that step, so
+    the recorded agent reacted to an ego that was elsewhere. Without a recorded ego (CommonRoad: progress
+    reference ``goal_region``) nothing in the recording reacted to this ego: every collision is blind. An ego on
+    its logged path meets what the recording met. None for SUMO's reactive closed loop (its agents react)."""
+    from interact.sim.metrics import no_ego_at_fault_collisions
+
+    mode = log.metadata.get("mode")
+    replayed_reactively = mode == REACTIVE and "reacted" in log.metadata
+    if mode != NONREACTIVE and not replayed_reactively:
+        return None
+    logged = log.metadata.get("expert") in ("recorded_ego", "sumo_driver")
+    index = {track: a for a, track in enumerate(log.agents.ids)}
+    events, all_events = [], no_ego_at_fault_collisions(log).details["collisions"]
+    for event in all_events:
+        t, kind = event["step"], int(log.agents.types[index[event["track"]]])
+        if replayed_reactively and kind in (AgentType.VEHICLE, AgentType.CYCLIST):
+            continue
+        off = None
+        if logged:
+            off = float(np.hypot(*(log.ego[t, :2] - log.expert[min(t, len(log.expert) - 1), :2])))
+            if off <= OFF_LOG_M:
+                continue
+        events.append({**event, "off_log_m": off})
+    return BlindCollisions(len(all_events), len(events), sum(e["at_fault"] for e in events), tuple(events))
 
 
 # ---------------------------------------------------------------------------------------------- goal
