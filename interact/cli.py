@@ -30,6 +30,8 @@ SUMO_DRIVER = "idm"
 """``interact.planning.registry.SUMO_DRIVER``: SUMO's own driver, a planner only in the closed-loop simulator."""
 BENCH_PLANNERS = (SUMO_DRIVER, *PLANNERS)
 """``interact.planning.registry.BENCH_PLANNERS``: what ``bench --planner`` accepts."""
+LOG_PLANNER = "log"
+"""``interact.bench.runner.LOG_PLANNER``: ``bench --planner log`` scores a recorded suite's recorded ego itself."""
 PREDICTORS = ("cv", "smart", "smart-uncond")
 """``interact.planning.registry.PREDICTORS``' names: constant velocity, the learned model conditioned on the
 ego's anchor, and unconditioned."""
@@ -342,9 +344,10 @@ def _cmd_bench(args) -> int:
     from interact.bench.runner import read_results, run_benchmark
 
     planners = args.planner.split(",")
-    unknown = [p for p in planners if p not in BENCH_PLANNERS]
+    known = (*BENCH_PLANNERS, LOG_PLANNER)
+    unknown = [p for p in planners if p not in known]
     if unknown:
-        return _usage_error(f"--planner: unknown {', '.join(unknown)} (known: {', '.join(BENCH_PLANNERS)})")
+        return _usage_error(f"--planner: unknown {', '.join(unknown)} (known: {', '.join(known)})")
     results = Path(args.out) / "results.parquet"
     earlier = {}
     if args.resume and results.is_file():
@@ -354,7 +357,8 @@ def _cmd_bench(args) -> int:
     try:
         summary = run_benchmark(args.suite.split(","), planners, args.out, predictor=args.predictor,
                                 workers=args.workers, limit=args.limit, resume=args.resume, timeout=args.timeout,
-                                ray_address=args.ray, mode=args.mode, overwrite=args.overwrite)
+                                ray_address=args.ray, mode=args.mode, overwrite=args.overwrite,
+                                reactive=args.reactive)
     except ValueError as exc:  # a bad request (suite, workers, timeout, Ray missing): nothing was run
         return _usage_error(str(exc))
     _print_summary(summary, args.out)
@@ -523,6 +527,8 @@ def _print_summary(summary: dict, out: str) -> None:
         print(_wrapped(f"Columns: means over each planner's runs (indented rows: per suite). {term_legend(terms)}"))
     for failure in summary["failures"]:
         print(f"FAILED {failure['planner']} on {failure['scenario_id']}: {failure['error'].strip().splitlines()[-1]}")
+    for skipped in summary.get("skipped", []):
+        print(f"SKIPPED {skipped['planner']} on {skipped['scenario_id']}: {skipped['reason']}")
     if summary.get("worker_peak_rss_mb") is not None:
         print(f"peak memory of one worker: {summary['worker_peak_rss_mb']:.0f} MB")
     print(f"outputs in {out}: results.parquet, summary.json, config.json, logs/<planner>/<scenario>/")
@@ -650,7 +656,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--suite", required=True, help="suite name(s), comma separated (`interact scenarios list`; "
                    "commonroad:DIR / av2:DIR / womd:DIR replay recordings)")
     p.add_argument("--planner", required=True,
-                   help=f"planner name(s), comma separated ({', '.join(BENCH_PLANNERS)}; {SUMO_DRIVER}: SUMO's driver)")
+                   help=f"planner name(s), comma separated ({', '.join(BENCH_PLANNERS)}, {LOG_PLANNER}; {SUMO_DRIVER}: "
+                        f"SUMO's driver; {LOG_PLANNER}: a recording's own ego)")
     p.add_argument("--predictor", choices=PREDICTORS, default="cv", help="INTERACT's predictor (see `plan`)")
     p.add_argument("--workers", type=int, default=None, help="local worker processes (default: the CPU count; 0: "
                    "sequential, in this process)")
@@ -659,7 +666,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=DEFAULT_TIMEOUT_S,
                    help="seconds a task may run before it is killed and recorded as failed")
     p.add_argument("--mode", choices=("reactive", "nonreactive"), default="reactive",
-                   help="SUMO agents react to the ego, or replay the expert run (recorded suites always replay)")
+                   help="SUMO agents react to the ego, or replay the expert run (recorded suites: see --reactive)")
+    p.add_argument("--reactive", action="store_true", help="recorded suites: agents follow their logged paths and "
+                   "brake for the ego (IDM), instead of replaying blindly")
     p.add_argument("--limit", type=int, default=None, help="run only the first N scenarios of each suite "
                    "(default: all)")
     p.add_argument("--resume", action="store_true", help="keep the finished runs in --out and run the rest; says "

@@ -6,15 +6,17 @@ temporary directory under the output, run it in closed loop (``interact.sim.engi
 (``interact.sim.metrics.cls_score``; interPlan's lane-change-to-goal term on ``lane-change`` scenarios, which
 the ``smoke`` suite consists of too), save its run log and return one flat row. In ``mode`` nonreactive the agents
 replay the scenario's expert run instead (``interact.sim.replay.nonreactive_loop``); a recorded suite
-``commonroad:DIR`` / ``av2:DIR`` imports each recording and replays it (``interact.sim.replay.log_replay``),
-reporting ``goal_reached`` beside the score. Outputs in ``out_dir``:
+``commonroad:DIR`` / ``av2:DIR`` / ``womd:DIR`` imports each recording and replays it
+(``interact.sim.replay.log_replay``; planner ``log``: the recorded ego itself), reporting ``goal_reached`` and the
+non-reactive caveat on its collisions (``BLIND_COLUMNS``) beside the score. Outputs in ``out_dir``:
 
 * ``results.parquet``: one row per scenario x planner: id, suite, type, density, behaviour, seed, planner, mode, every
   metric term and the score, the planner's per-stage step timing (``timing_<stage>_{p50,p95,max}_ms``; stage
   ``wall`` is the wall time of the whole ``plan`` call), the simulation overhead, the worker's peak memory
   (``worker_peak_rss_mb``), the fallback count, the plan consistency (``plan_consistency_2s_m`` and
   ``plan_consistency_2s_p95_m``: ``interact.sim.metrics.plan_consistency``, a diagnostic, no score term; absent for
-  the expert run, which has no plans), the status (``ok`` / ``failed``) and the error traceback. A failed task scores
+  the expert run, which has no plans), the status (``ok`` / ``failed``) and the error traceback (skipped tasks,
+``SKIPPED``, only in ``summary.json``). A failed task scores
   0 and its terms are null, never dropped.
 * ``summary.json``: per planner the mean score (failures count as 0) and per-term means (over the ok rows),
   overall and per suite, density and behaviour, plus the list of failures and the largest worker peak memory.
@@ -67,7 +69,14 @@ PlannerFactory = Callable[..., Planner]
 """Builds a planner: ``factory(name, predictor=..., seed=...)`` (``make_planner``'s signature). Must be picklable
 (a module-level function) for the process pool."""
 
-OK, FAILED = "ok", "failed"
+OK, FAILED, SKIPPED = "ok", "failed", "skipped"
+"""Row statuses. A skipped task is no run: a recorded suite's file that is no planning scene (a CommonRoad map
+without a planning problem, a planning problem without a map) or the ``log`` row of a recording without a recorded
+ego. Its row, with the reason in ``error``, is kept out of ``results.parquet`` and the means and listed in
+``summary.json``'s ``skipped``."""
+LOG_PLANNER = "log"
+"""``interact.sim.replay.LOG_PLANNER``: the recorded ego itself as the planner of a recorded suite's row (no
+planner is built; ``interact.sim.replay.expert_replay``)."""
 LANE_CHANGE_TYPES = ("lane-change",)
 """Scenario types scored with interPlan's lane_changes_to_goal term."""
 
@@ -87,7 +96,11 @@ PLAN_CONSISTENCY_COLUMNS = ("plan_consistency_2s_m", "plan_consistency_2s_p95_m"
 """The row's ``plan_consistency`` (mean, p95 [m]) at ``PLAN_CONSISTENCY_HORIZON_S`` = 2 s."""
 _NON_METRIC = (*IDENTITY_COLUMNS, "fallbacks", "emergency_brakes", "status", "error")
 _TIMING_PREFIXES = ("timing_", "overhead_", "worker_")  # measured, not scored: they differ from run to run
-_DIAGNOSTIC_PREFIXES = ("plan_consistency_",)  # deterministic but no score term: kept out of the term means
+_DIAGNOSTIC_PREFIXES = ("plan_consistency_", "collisions_")  # deterministic but no score term: kept out of the means
+BLIND_COLUMNS = ("collisions_total", "collisions_blind", "collisions_blind_at_fault")
+"""A replayed row's collisions with nuPlan's non-reactive caveat (``interact.sim.replay.blind_collisions``): agents
+the ego touched, of them those that replayed their log blindly while the ego was off its logged path, and of those
+the ones counted at fault."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +117,8 @@ class Task:
     mode: str = REACTIVE
     recording: str | None = None
     """The CommonRoad file / AV2 folder of a recorded suite's scenario; None for the SUMO suites."""
+    reactive: bool = False
+    """A recorded suite's agents brake for the ego (``interact.sim.replay.ReactiveConfig``), else they replay."""
     scratch: str | None = None
     """This benchmark run's own folder for scenario builds (``run_benchmark``: ``out_dir/tmp/<run id>``); None:
     ``out_dir/tmp``."""
@@ -153,7 +168,7 @@ def _identity(task: Task) -> dict[str, Any]:
     if task.recording is not None:  # recorded traffic: no density or behaviour to draw, the agents replay
         return {"scenario_id": task.scenario_id, "suite": task.suite, "type": task.suite.partition(":")[0],
                 "density": "recorded", "behaviour": "replay", "seed": 0, "planner": task.planner,
-                "mode": NONREACTIVE}
+                "mode": REACTIVE if task.reactive else NONREACTIVE}
     key = _spec(task.suite, task.scenario_id).key
     return {"scenario_id": task.scenario_id, "suite": task.suite, "type": key.type,
             "density": DENSITY_NAMES[key.density], "behaviour": BEHAVIOUR_CODES[key.behaviour], "seed": key.seed,
@@ -164,15 +179,26 @@ def _seed(task: Task) -> int:
     return 0 if task.recording is not None else _spec(task.suite, task.scenario_id).key.seed
 
 
-def _replay_log(task: Task, planner: Planner):
-    """The log-replay ``RunLog`` of a recorded suite's task."""
-    from interact.sim.replay import log_replay, replay_from_import
+class _Skip(Exception):
+    """A task that is no run (``SKIPPED``); the message is the reason."""
+
+
+def _replay_log(task: Task, planner: Planner | None):
+    """The log-replay ``RunLog`` of a recorded suite's task; ``planner`` None: the recorded ego itself
+    (``LOG_PLANNER``). ``_Skip`` for a file that is no planning scene and for the log row of a recording without a
+    recorded ego."""
+    from interact.sim.replay import NoRecordedEgo, ReactiveConfig, expert_replay, log_replay, replay_from_import
 
     kind = task.suite.partition(":")[0]
     if kind == "commonroad":
-        from interact.io.commonroad import import_commonroad
+        from interact.io.commonroad import CommonRoadImportError, import_commonroad
 
-        imported = import_commonroad(task.recording)
+        try:
+            imported = import_commonroad(task.recording)
+        except CommonRoadImportError as exc:
+            if "not a planning scene" in exc.problem:  # the importer's wording for map-only / problem-only files
+                raise _Skip(exc.problem) from None
+            raise
     elif kind == "womd":
         from interact.io.womd import import_womd
 
@@ -181,7 +207,13 @@ def _replay_log(task: Task, planner: Planner):
         from interact.io.av2 import import_av2
 
         imported = import_av2(task.recording)
-    return log_replay(replay_from_import(imported, task.scenario_id), planner)
+    replay = replay_from_import(imported, task.scenario_id)
+    if planner is None:
+        try:
+            return expert_replay(replay)
+        except NoRecordedEgo as exc:
+            raise _Skip(f"no log row: {exc}") from None
+    return log_replay(replay, planner, reactive=ReactiveConfig() if task.reactive else None)
 
 
 def failed_row(task: Task, error: str) -> dict[str, Any]:
@@ -194,11 +226,12 @@ def run_task(task: Task) -> dict[str, Any]:
     # Imported here so that a spawned worker pays for the engine only when it runs a task.
     from interact.sim.engine import closed_loop, expert_log
     from interact.sim.metrics import PLAN_CONSISTENCY_HORIZON_S, cls_score, plan_consistency
-    from interact.sim.replay import goal_reached, nonreactive_loop
+    from interact.sim.replay import blind_collisions, goal_reached, nonreactive_loop
 
     try:
-        # SUMO's own driver (SUMO_DRIVER) is no planner: its run is the expert run, without planner timings.
-        planner = None if task.planner == SUMO_DRIVER else _TimedPlanner(
+        # SUMO's own driver (SUMO_DRIVER) and the recorded ego (LOG_PLANNER) are no planners: their runs are the
+        # expert runs, without planner timings.
+        planner = None if task.planner in (SUMO_DRIVER, LOG_PLANNER) else _TimedPlanner(
             task.factory(task.planner, predictor=task.predictor, seed=_seed(task)))
         if task.recording is not None:
             log, lane_changes, obstacles, kind = _replay_log(task, planner), False, (), ""
@@ -222,11 +255,16 @@ def run_task(task: Task) -> dict[str, Any]:
         consistency = plan_consistency(log, PLAN_CONSISTENCY_HORIZON_S)
         diagnostics = {} if consistency is None else dict(zip(PLAN_CONSISTENCY_COLUMNS,
                                                               (consistency.mean_m, consistency.p95_m), strict=True))
+        blind = blind_collisions(log)  # replayed agents: which collisions the replay's blindness may have made
+        if blind is not None:
+            diagnostics.update(zip(BLIND_COLUMNS, (blind.collisions, blind.blind, blind.blind_at_fault), strict=True))
         overhead = log.metadata.get("overhead_ms", {})
         return {**_identity(task), **scores, **diagnostics, **(planner.columns() if planner else {}),
                 **{f"overhead_{k}_ms": float(v) for k, v in overhead.items()},
                 "fallbacks": int(log.metadata.get("fallbacks", 0)),
                 "emergency_brakes": int(log.metadata.get("emergency_brakes", 0)), "status": OK, "error": None}
+    except _Skip as exc:
+        return {**_identity(task), "score": None, "status": SKIPPED, "error": f"skipped: {exc}"}
     except Exception:
         return failed_row(task, traceback.format_exc())
 
@@ -266,10 +304,12 @@ def _columns(rows: Iterable[dict[str, Any]]) -> list[str]:
 
 
 def write_results(path: Path, rows: list[dict[str, Any]]) -> None:
-    """``results.parquet``: the rows with the union of their columns (missing values are null)."""
+    """``results.parquet``: the rows (but the skipped ones) with the union of their columns (missing values are
+    null)."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    rows = [row for row in rows if row["status"] != SKIPPED]
     columns = _columns(rows)
     table = pa.Table.from_pydict({c: [row.get(c) for row in rows] for c in columns})
     _atomic_write(path, lambda p: pq.write_table(table, p))
@@ -301,7 +341,11 @@ def _aggregate(rows: list[dict[str, Any]], metrics: list[str]) -> dict[str, Any]
 
 
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """``summary.json`` (module docstring): per planner overall and per suite / density / behaviour."""
+    """``summary.json`` (module docstring): per planner overall and per suite / density / behaviour; the skipped
+    rows (``SKIPPED``) only in ``skipped``, with their reasons."""
+    skipped = [{"scenario_id": r["scenario_id"], "planner": r["planner"], "reason": r["error"]}
+               for r in rows if r["status"] == SKIPPED]
+    rows = [r for r in rows if r["status"] != SKIPPED]
     metrics = metric_columns(rows)
     planners: dict[str, Any] = {}
     for planner in dict.fromkeys(r["planner"] for r in rows):
@@ -314,7 +358,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     failures = [{"scenario_id": r["scenario_id"], "planner": r["planner"], "error": r["error"]}
                 for r in rows if r["status"] != OK]
     peaks = [r["worker_peak_rss_mb"] for r in rows if r.get("worker_peak_rss_mb") is not None]
-    return {"suite_version": SUITE_VERSION, "planners": planners, "failures": failures,
+    return {"suite_version": SUITE_VERSION, "planners": planners, "failures": failures, "skipped": skipped,
             "worker_peak_rss_mb": max(peaks, default=None)}
 
 
@@ -334,13 +378,16 @@ def _planner_config(factory: PlannerFactory, name: str, predictor: str) -> Any:
     the factory's default; each scenario's planner gets the scenario's seed (``config.json`` ``seeds``)."""
     if name == SUMO_DRIVER:
         return {"type": "sumo-driver", "config": "SUMO's own driver as the ego: the expert run of each scenario"}
+    if name == LOG_PLANNER:
+        return {"type": "recorded-ego", "config": "the recorded ego's own states, not tracked (recorded suites)"}
     planner = factory(name, predictor=predictor, seed=0)
     config = getattr(planner, "config", None)
     return {"type": type(planner).__name__, "config": asdict(config) if is_dataclass(config) else config}
 
 
 def make_config(suites: list[str], planners: list[str], predictor: str, tasks: list[Task], workers: int,
-                limit: int | None, factory: PlannerFactory, mode: str = REACTIVE) -> dict[str, Any]:
+                limit: int | None, factory: PlannerFactory, mode: str = REACTIVE,
+                reactive: bool = False) -> dict[str, Any]:
     """``config.json`` (module docstring)."""
     import scipy
     import sumo
@@ -354,6 +401,8 @@ def make_config(suites: list[str], planners: list[str], predictor: str, tasks: l
         "predictor": predictor, "workers": workers,
         # Rows of recorded suites say nonreactive whatever the mode: recorded agents can only replay.
         "mode": mode,
+        # Recorded suites: agents that brake for the ego along their logged paths (interact.sim.replay).
+        "reactive_replay": reactive,
         "versions": {"python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
                      "sumo": getattr(sumo, "__version__", None)},
         "hardware": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
@@ -525,11 +574,14 @@ def recorded_scenarios(suite: str) -> list[tuple[str, Path]]:
 
 
 def _tasks(suites: list[str], planners: list[str], predictor: str, out_dir: Path, limit: int | None,
-           factory: PlannerFactory, mode: str = REACTIVE) -> list[Task]:
+           factory: PlannerFactory, mode: str = REACTIVE, reactive: bool = False) -> list[Task]:
     tasks: dict[tuple[str, str], Task] = {}
     for suite in suites:
         if suite in SUITES:
             scenarios = [(spec.id, None) for spec in SUITES[suite][:limit]]
+            if LOG_PLANNER in planners:
+                raise ValueError(f"planner {LOG_PLANNER!r} is a recording's ego: suite {suite!r} is simulated (its "
+                                 f"expert run is SUMO's driver, planner {SUMO_DRIVER!r})")
         else:
             scenarios = [(sid, str(path)) for sid, path in recorded_scenarios(suite)[:limit]]
             if SUMO_DRIVER in planners:
@@ -539,7 +591,8 @@ def _tasks(suites: list[str], planners: list[str], predictor: str, out_dir: Path
             for planner in planners:
                 # A scenario in two suites runs once (under the first suite named).
                 tasks.setdefault((scenario_id, planner), Task(suite, scenario_id, planner, predictor, str(out_dir),
-                                                              factory, mode, recording))
+                                                              factory, mode, recording,
+                                                              reactive and recording is not None))
     return list(tasks.values())
 
 
@@ -611,7 +664,8 @@ def _prepare_output(out: Path, resume: bool, overwrite: bool) -> tuple[bool, Any
 def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.PathLike, predictor: str = "cv",
                   workers: int | None = None, limit: int | None = None, resume: bool = False, progress: bool = True,
                   factory: PlannerFactory = make_planner, timeout: float = DEFAULT_TIMEOUT_S,
-                  ray_address: str | None = None, mode: str = REACTIVE, overwrite: bool = False) -> dict[str, Any]:
+                  ray_address: str | None = None, mode: str = REACTIVE, overwrite: bool = False,
+                  reactive: bool = False) -> dict[str, Any]:
     """Run every scenario of ``suites`` (the first ``limit`` of each) with every planner; write the outputs to
     ``out_dir`` (module docstring) and return the summary.
 
@@ -624,7 +678,10 @@ def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.Path
     (``PlannerFactory``; the seam for test planners); the planner ``SUMO_DRIVER`` is SUMO's own driver, never
     built. The results describe exactly the requested tasks: rows of earlier runs outside them are not kept.
     ``mode`` (``MODES``): reactive SUMO agents or non-reactive ones that replay the expert run; suites ``KIND:DIR``
-    (``recorded_scenarios``) are recorded traffic, always replayed. Each row and ``config.json`` record the mode.
+    (``recorded_scenarios``) are recorded traffic, replayed: blindly, or with ``reactive`` by agents that brake for
+    the ego along their logged paths (``interact.sim.replay.ReactiveConfig``; rows of mode reactive). Each row and
+    ``config.json`` record the mode. Planner ``LOG_PLANNER`` (recorded suites only) scores the recorded ego itself;
+    a recording without one, or a file that is no planning scene, gives a skipped row (``SKIPPED``).
 
     The output folder is locked for the run (``LOCK_FILE``): a second benchmark into it is refused with
     ``OutputPathError``. A folder holding an earlier run's outputs (``BENCH_OUTPUTS``) is refused too, unless
@@ -652,9 +709,10 @@ def run_benchmark(suites: list[str], planners: list[str], out_dir: str | os.Path
 
         import_ray()  # fails early, with the install hint, if Ray is missing
     scratch = out / "tmp" / f"{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    tasks = [replace(t, scratch=str(scratch)) for t in _tasks(suites, planners, predictor, out, limit, factory, mode)]
+    tasks = [replace(t, scratch=str(scratch))
+             for t in _tasks(suites, planners, predictor, out, limit, factory, mode, reactive)]
     # Resolving the planners' configs builds each planner once: an unknown name fails here, before any output.
-    config = make_config(suites, planners, predictor, tasks, workers, limit, factory, mode)
+    config = make_config(suites, planners, predictor, tasks, workers, limit, factory, mode, reactive)
     config["executor"] = {"kind": "sequential" if workers == 0 and ray_address is None else
                           "ray" if ray_address is not None else "process-pool",
                           "ray_address": ray_address, "timeout_s": timeout}
