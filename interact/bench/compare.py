@@ -16,6 +16,10 @@ Per suite (the suite of P's row) and over all pairs:
   ``lane_changes_to_goal``, ``ego_is_comfortable`` and the plan consistency (``plan_consistency_2s_m`` and
   ``..._p95_m``, ``interact.sim.metrics.plan_consistency``).
 
+Per scene: every pair whose scores differ by more than tau, with the terms in which the two runs differ (and the
+collisions that nuPlan's non-reactive caveat marks, ``interact.sim.replay.blind_collisions``), so a suite's mean
+difference can be traced to its scenes.
+
 Several results folders: each planner's rows come from the first folder, in the order given, that holds that
 planner, so a planner run on its own (``interact bench --predictor smart``) pairs with the baseline of another
 run: ``interact compare SMART_DIR CV_DIR --baseline pdm-closed`` takes ``interact`` from SMART_DIR and
@@ -33,7 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from interact.bench.runner import OK, PLAN_CONSISTENCY_COLUMNS, REACTIVE, read_results
+from interact.viz.names import term_header
+
+from interact.bench.runner import BLIND_COLUMNS, OK, PLAN_CONSISTENCY_COLUMNS, REACTIVE, metric_columns, read_results
 
 TIE_TOLERANCE = 0.01
 """tau: a pair whose score difference is at most this in magnitude is a tie (our choice: scores print with 3
@@ -101,6 +107,20 @@ class GroupComparison:
 
 
 @dataclass(frozen=True)
+class SceneDifference:
+    """One pair whose scores differ by more than tau: its ``scenario_id`` and ``suite``, both ``score``s, their
+    ``difference`` planner - baseline, and ``terms``: each term (or collision count, ``BLIND_COLUMNS``) whose
+    values differ, as (planner, baseline), None where a run lacks it (a failed run)."""
+
+    scenario_id: str
+    suite: str
+    planner_score: float
+    baseline_score: float
+    difference: float
+    terms: dict[str, tuple[float | None, float | None]]
+
+
+@dataclass(frozen=True)
 class Comparison:
     """``compare``'s result: both ``Source``s, the agent ``mode``, one ``GroupComparison`` per suite (in the order
     of the planner's rows) and ``overall``, the scenario ids only one of the two has (left out of the pairs), and
@@ -113,6 +133,8 @@ class Comparison:
     overall: GroupComparison
     planner_only: tuple[str, ...]
     baseline_only: tuple[str, ...]
+    scenes: tuple[SceneDifference, ...] = ()
+    """The pairs that differ (``SceneDifference``), in the order of the planner's rows."""
     tie_tolerance: float = TIE_TOLERANCE
     confidence: float = CONFIDENCE
     resamples: int = BOOTSTRAP_RESAMPLES
@@ -165,6 +187,26 @@ def compare_pairs(name: str, pairs: list[tuple[dict[str, Any], dict[str, Any]]],
     tau = tie_tolerance + 1e-12
     return GroupComparison(name, len(pairs), _stats(planner), _stats(baseline), float(d.mean()), low, high,
                            wins=int(np.sum(d > tau)), ties=int(np.sum(np.abs(d) <= tau)), losses=int(np.sum(d < -tau)))
+
+
+_AGGREGATES = ("multiplicative", "weighted", "score")  # what the terms make, not terms: left out of a scene's list
+
+
+def scene_differences(pairs: list[tuple[dict[str, Any], dict[str, Any]]],
+                      tie_tolerance: float = TIE_TOLERANCE) -> tuple[SceneDifference, ...]:
+    """The ``SceneDifference`` of each (planner row, baseline row) pair whose scores differ by more than
+    ``tie_tolerance`` (module docstring)."""
+    out = []
+    for p, b in pairs:
+        d = p["score"] - b["score"]
+        if abs(d) <= tie_tolerance + 1e-12:  # as compare_pairs' ties
+            continue
+        columns = [c for c in metric_columns([p, b]) if c not in _AGGREGATES] + list(BLIND_COLUMNS)
+        terms = {c: (p.get(c), b.get(c)) for c in columns
+                 if (p.get(c), b.get(c)) != (None, None) and p.get(c) != b.get(c)}
+        out.append(SceneDifference(p["scenario_id"], p["suite"], float(p["score"]), float(b["score"]), float(d),
+                                   terms))
+    return tuple(out)
 
 
 # ---------------------------------------------------------------------------------------------- inputs
@@ -235,7 +277,7 @@ def compare(folders: list[str | os.PathLike] | str | os.PathLike, baseline: str,
     return Comparison(p_source, b_source, next(iter(modes))[0], suites, compare_pairs("overall", pairs, **settings),
                       planner_only=tuple(r["scenario_id"] for r in p_rows if r["scenario_id"] not in b_by_id),
                       baseline_only=tuple(r["scenario_id"] for r in b_rows if r["scenario_id"] not in p_ids),
-                      **settings)
+                      scenes=scene_differences(pairs, tie_tolerance), **settings)
 
 
 # ---------------------------------------------------------------------------------------------- table
@@ -275,4 +317,25 @@ def format_comparison(c: Comparison) -> str:
     if c.planner_only or c.baseline_only:
         lines.append(f"unpaired, left out: {len(c.planner_only)} scenarios only {p} ran, {len(c.baseline_only)} "
                      f"only {b} ran")
+    lines.append(format_scenes(c))
+    return "\n".join(lines)
+
+
+def _value(v: float | None) -> str:
+    return "-" if v is None else f"{v:g}" if float(v).is_integer() else f"{v:.2f}"
+
+
+def format_scenes(c: Comparison) -> str:
+    """The per-scene section of ``compare``'s table: one line per pair that differs, with the differing terms as
+    ``term A/B``."""
+    p, b = c.planner.planner, c.baseline.planner
+    if not c.scenes:
+        return f"per scene: no pair differs by more than {c.tie_tolerance:g}"
+    width = max(12, *(len(s.scenario_id) for s in c.scenes))
+    lines = [f"per scene where they differ (|diff| > {c.tie_tolerance:g}), terms as {p}/{b}:",
+             f"  {'scenario':<{width}} {p:>{max(len(p), 6)}} {b:>{max(len(b), 6)}} {'diff':>7}  terms that differ"]
+    for s in c.scenes:
+        terms = ", ".join(f"{term_header(t)} {_value(x)}/{_value(y)}" for t, (x, y) in s.terms.items())
+        lines.append(f"  {s.scenario_id:<{width}} {s.planner_score:>{max(len(p), 6)}.3f} "
+                     f"{s.baseline_score:>{max(len(b), 6)}.3f} {s.difference:>+7.3f}  {terms or '-'}")
     return "\n".join(lines)
