@@ -37,9 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from interact.viz.names import term_header
-
 from interact.bench.runner import BLIND_COLUMNS, OK, PLAN_CONSISTENCY_COLUMNS, REACTIVE, metric_columns, read_results
+from interact.viz.names import term_header
 
 TIE_TOLERANCE = 0.01
 """tau: a pair whose score difference is at most this in magnitude is a tie (our choice: scores print with 3
