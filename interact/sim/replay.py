@@ -5,12 +5,19 @@ driven by the same loop as in ``interact.sim.engine.closed_loop`` (``PlannerDriv
 history from ``AgentHistory``, ``planner.plan``, one DT of ``control.track`` with actuator lags) and the result is
 the same ``RunLog``, so the same metrics (``interact.sim.metrics``) score it. Two sources of recordings:
 
-* real recorded scenes (``interact.io``: CommonRoad, Argoverse 2) through ``replay_from_import``: the ego starts
-  from the planning problem's initial state (AV2: the AV at the current step) and the run lasts to the end of the
-  recording. The progress reference (``RunLog.expert``) is the recorded ego where there is one (AV2), else the
-  distance to the goal region along the route (``goal_reference``);
+* real recorded scenes (``interact.io``: CommonRoad, Argoverse 2, Waymo Open Motion) through ``replay_from_import``:
+  the run lasts to the end of the recording. Where the ego was recorded (AV2, WOMD) the run starts from its logged
+  state at the current step (``recorded_ego_states``: derivatives over the whole track, so the first state has the
+  same central differences as every other) and the recorded ego is the progress reference (``RunLog.expert``);
+  ``expert_replay`` scores that recorded ego itself as a run (the benchmark's planner ``log``). CommonRoad records
+  only the planning problem's initial state: the run starts there and the reference is the distance to the goal
+  region along the route (``goal_reference``);
 * a SUMO scenario in non-reactive mode (``nonreactive_loop``): the agents replay the tracks of the expert run
   (``interact.sim.engine.expert_log``, SUMO's own driver as the ego), which is also the progress reference.
+
+The agents replay blindly unless ``log_replay`` is given a ``ReactiveConfig`` (vehicles brake for the ego along
+their logged paths, IDM's interaction term). ``blind_collisions`` marks the collisions nuPlan's non-reactive caveat
+applies to: with an agent that replays its log while the ego is off its logged path.
 
 Whether the ego reached the goal region is one extra reported term (``goal_reached``), not part of the CLS
 product or weighted mean. Steps are ``DT`` apart; log step 0 is the ego's start.
