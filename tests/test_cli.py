@@ -142,7 +142,7 @@ def test_missing_optional_package_names_its_extra(monkeypatch, capsys):
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["--suite", "smoke", "--planner", "idm,nope"], "--planner: unknown nope (known: idm, interact, pdm-closed)"),
+    (["--suite", "smoke", "--planner", "idm,nope"], "--planner: unknown nope (known: idm, interact, pdm-closed, log)"),
     (["--suite", "nope", "--planner", "idm"], "unknown suite 'nope'"),
     (["--suite", "smoke", "--planner", "idm", "--timeout", "0"], "timeout (0.0 s)"),
 ])
