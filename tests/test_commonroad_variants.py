@@ -1,6 +1,6 @@
 """CommonRoad variants built with commonroad-io's own writer: other time steps (resampled to 0.1 s, headings across
-+-pi), every goal form, protobuf and map-only files, traffic lights into the scene's signals, large maps cropped;
-and the map-only / problem-only files of ../shared/data."""
++-pi), every goal form, 2024 protobuf scenarios (three files) and map-only files, traffic lights into the scene's
+signals, large maps cropped; and the map-only / problem-only files of ../shared/data."""
 
 from __future__ import annotations
 
@@ -263,6 +263,88 @@ def test_commonroad_io_s_2024_protobuf_map_file(tmp_path):
     garbage.write_bytes(b"\xff\xff\xff\xff not protobuf")
     with pytest.raises(CommonRoadImportError, match="garbage.pb: not a CommonRoad protobuf file"):
         import_commonroad(garbage)
+
+
+def write_protobuf_scenario(folder: Path, monkeypatch) -> dict[str, Path]:
+    """US-101 written by commonroad-io's 2024 protobuf writer under its own default names (in ``folder``)."""
+    scenario, problems = read(DATA / "USA_US101-3_3_T-1.xml")
+    writer = CommonRoadFileWriter(scenario, problems, author="interact tests", affiliation="-", source="-",
+                                  decimal_precision=10, file_format=FileFormat.PROTOBUF)
+    monkeypatch.chdir(folder)  # the writer's default names are relative
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        writer.write_map_to_file(None, OverwriteExistingFile.ALWAYS)
+        writer.write_dynamic_to_file(None, OverwriteExistingFile.ALWAYS)
+        writer.write_scenario_to_file(None, OverwriteExistingFile.ALWAYS)
+    files = {"map": folder / "USA_US101-3.pb", "dynamic": folder / "USA_US101-3_3_T-1.pb",
+             "scenario": folder / "USA_US101-3_3_T-1-SC.pb"}
+    assert sorted(folder.glob("*.pb")) == sorted(files.values())
+    return files
+
+
+@needs_data
+@pytest.mark.parametrize("given", ["map", "dynamic", "scenario", "folder"])
+def test_a_2024_protobuf_scenario_imports_as_its_xml(tmp_path, monkeypatch, given):
+    """US-101 as a 2024 protobuf scenario (map, dynamic and scenario files), given as any one of them or their
+    folder: the same lanes, agents, ego, route and goal as the XML."""
+    pytest.importorskip("commonroad.common.reader.file_reader_protobuf")
+    files = write_protobuf_scenario(tmp_path, monkeypatch)
+    xml = import_commonroad(DATA / "USA_US101-3_3_T-1.xml")
+    pb = import_commonroad(tmp_path if given == "folder" else files[given])
+    a, b = xml.scene, pb.scene
+    assert pb.scene.metadata["format_version"] == "2024" and pb.scene.metadata["name"] == "USA_US101-3_3_T-1"
+    assert a.map.lanes.keys() == b.map.lanes.keys()
+    for lane_id, lane in a.map.lanes.items():
+        other = b.map.lanes[lane_id]
+        np.testing.assert_allclose(other.centerline, lane.centerline, atol=1e-6)
+        np.testing.assert_allclose(other.width, lane.width, atol=1e-6)
+        assert (other.kind, other.left, other.right, other.opposite, other.successors, other.predecessors) == (
+            lane.kind, lane.left, lane.right, lane.opposite, lane.successors, lane.predecessors)
+        assert other.speed_limit == pytest.approx(lane.speed_limit, abs=1e-6)
+    for name in ("x", "y", "heading", "speed", "acceleration", "yaw_rate"):
+        assert getattr(b.ego, name) == pytest.approx(getattr(a.ego, name), abs=1e-6)
+    assert b.route.lane_ids == a.route.lane_ids
+    np.testing.assert_allclose(b.route.goal_xy, a.route.goal_xy, atol=1e-6)
+    assert pb.goal.lane_ids == xml.goal.lane_ids and pb.goal.steps == xml.goal.steps
+    assert pb.goal.speed == pytest.approx(xml.goal.speed, abs=1e-6)
+    for agents, other in ((xml.recorded, pb.recorded), (a.agents, b.agents)):
+        assert other.ids == agents.ids
+        np.testing.assert_array_equal(other.types, agents.types)
+        np.testing.assert_array_equal(other.valid, agents.valid)
+        for name in ("length", "width", "x", "y", "heading", "vx", "vy"):
+            np.testing.assert_allclose(getattr(other, name), getattr(agents, name), atol=1e-6)
+
+
+@needs_data
+@pytest.mark.parametrize("missing, given", [("map", "scenario"), ("dynamic", "map"), ("scenario", "dynamic")])
+def test_a_2024_protobuf_scenario_s_missing_file_is_named(tmp_path, monkeypatch, missing, given):
+    pytest.importorskip("commonroad.common.reader.file_reader_protobuf")
+    files = write_protobuf_scenario(tmp_path, monkeypatch)
+    files[missing].unlink()
+    with pytest.raises(CommonRoadImportError) as info:
+        import_commonroad(files[given])
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(str(files[given]))
+    assert f"{files[missing].name} is missing" in message
+    assert {"map": "map file (lanelets)", "dynamic": "dynamic file (obstacles)",
+            "scenario": "scenario file (planning problems)"}[missing] in message
+
+
+@needs_data
+def test_the_bench_lists_a_2024_protobuf_scenario_as_one_row(tmp_path, monkeypatch):
+    """The three files of one scenario are one bench row (its scenario file), beside its XML twin's row; a lone
+    map file stays a row of its own (skipped as a map)."""
+    from interact.bench.runner import recorded_scenarios
+
+    pytest.importorskip("commonroad.common.reader.file_reader_protobuf")
+    files = write_protobuf_scenario(tmp_path, monkeypatch)
+    (tmp_path / "USA_US101-3_3_T-1.xml").write_bytes((DATA / "USA_US101-3_3_T-1.xml").read_bytes())
+    (tmp_path / "DEU_Other-1.pb").write_bytes(files["map"].read_bytes())
+    assert recorded_scenarios(f"commonroad:{tmp_path}") == [
+        ("DEU_Other-1.pb", tmp_path / "DEU_Other-1.pb"), ("USA_US101-3_3_T-1", tmp_path / "USA_US101-3_3_T-1.xml"),
+        ("USA_US101-3_3_T-1-SC.pb", files["scenario"])]
+    with pytest.raises(CommonRoadImportError, match="map only, not a planning scene"):
+        import_commonroad(tmp_path / "DEU_Other-1.pb")
 
 
 # ---------------------------------------------------------------------------------------------- signals, crop

@@ -541,7 +541,8 @@ def _run_pool(tasks: list[Task], workers: int, done: Callable[[dict[str, Any]], 
 
 def recorded_scenarios(suite: str) -> list[tuple[str, Path]]:
     """The (scenario id, path) of each scenario of a recorded suite ``KIND:DIR`` (``RECORDED_KINDS``), by id:
-    ``commonroad:DIR`` every ``*.xml`` / ``*.pb`` in DIR (id: the XML's stem, the .pb's name), ``av2:DIR`` every
+    ``commonroad:DIR`` every ``*.xml`` / ``*.pb`` in DIR, a 2024 protobuf scenario's three files as one, its
+    scenario file (id: the XML's stem, the .pb's name; ``scenario_paths``), ``av2:DIR`` every
     folder in DIR holding a ``scenario_*.parquet`` (id: the folder's name; DIR itself if it is one), ``womd:DIR`` every
     record of every ``*.tfrecord`` in DIR (id: the file's stem, ``-INDEX`` where it holds several).
     ``ValueError`` if there are none."""
@@ -552,9 +553,10 @@ def recorded_scenarios(suite: str) -> list[tuple[str, Path]]:
     root = Path(folder)
     if not root.is_dir():
         raise ValueError(f"suite {suite!r}: {root} is not a directory")
-    if kind == "commonroad":  # a .pb beside its .xml twin gets its own id
-        found = [(path.stem if path.suffix == ".xml" else path.name, path)
-                 for path in [*root.glob("*.xml"), *root.glob("*.pb")]]
+    if kind == "commonroad":  # a .pb beside its .xml twin gets its own id; a 2024 protobuf scenario is one row
+        from interact.io.commonroad import scenario_paths
+
+        found = [(path.stem if path.suffix == ".xml" else path.name, path) for path in scenario_paths(root)]
     elif kind == "womd":  # one scenario per record: FILE.tfrecord:INDEX
         from interact.io.womd import read_records
 

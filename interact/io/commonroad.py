@@ -1,4 +1,5 @@
-"""CommonRoad scenarios (XML 2018b / 2020a; protobuf ``.pb``) → ``ImportedScene``. Needs the extra ``[commonroad]``.
+"""CommonRoad scenarios (XML 2018b / 2020a; commonroad-io's 2024 protobuf) → ``ImportedScene``. Needs the extra
+``[commonroad]``.
 
 CommonRoad conventions this converts from: states give the vehicle / obstacle CENTRE, ``orientation``
 [rad] and a scalar ``velocity`` [m/s] along it, at integer steps of the file's ``timeStepSize`` (resampled here to
@@ -13,12 +14,14 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import tempfile
 import warnings
 import xml.etree.ElementTree as ET
 from collections import deque
 from dataclasses import replace
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -86,14 +89,17 @@ class CommonRoadImportError(SceneImportError):
 
 
 def import_commonroad(path: str | Path, ego_time_step: int = 0, vehicle: VehicleParams | None = None) -> ImportedScene:
-    """Import a CommonRoad scenario (``.xml``; ``.pb`` protobuf) with its (first) planning problem.
+    """Import a CommonRoad scenario with its (first) planning problem: an ``.xml`` file, or a 2024 protobuf scenario
+    given as any one of its map, dynamic and scenario ``.pb`` files or as their folder (``protobuf_scenario_files``),
+    converted as the XML is.
 
     ``ego_time_step`` is the current step of the scene in 0.1 s steps: it must be the planning problem's initial
     time step (converted from the file's time step), the only step at which the ego is known (CommonRoad benchmarks
     start at 0, so agents then have no history). ``vehicle`` is the ego geometry (default the Pacifica) used to move
     the problem's centre position to the rear axle. Raises ``CommonRoadImportError`` (one line naming the file and
-    the problem) for a missing or malformed file, an unsupported ``commonRoadVersion`` or time step, a map without a
-    planning problem, a planning problem without a map, or a goal that no lane reaches.
+    the problem) for a missing or malformed file (a 2024 scenario's missing file named), an unsupported
+    ``commonRoadVersion`` or time step, a map without a planning problem, a planning problem without a map, or a
+    goal that no lane reaches.
     """
     path = Path(path)
     try:
@@ -109,7 +115,8 @@ def _import_commonroad(path: Path, ego_time_step: int, vehicle: VehicleParams | 
     vehicle = vehicle if vehicle is not None else VehicleParams()
     if isinstance(ego_time_step, bool) or not isinstance(ego_time_step, int):
         raise CommonRoadImportError(path, f"ego_time_step must be an integer, got {ego_time_step!r}")
-    scenario, problems, version, points = _read_protobuf(path) if path.suffix == ".pb" else _read_xml(path)
+    scenario, problems, version, points = (_read_protobuf(path) if path.suffix == ".pb" or path.is_dir()
+                                           else _read_xml(path))
     network = scenario.lanelet_network
     has_problem = problems is not None and bool(problems.planning_problem_dict)
     if not has_problem:
@@ -155,7 +162,8 @@ def _import_commonroad(path: Path, ego_time_step: int, vehicle: VehicleParams | 
     road = crop_map(road, np.concatenate(task), keep=route.lane_ids)
     signals = _signals(scenario, road, last_step, ratio)
     meta = {
-        "source": "commonroad", "name": str(scenario.scenario_id), "file": path.name, "format_version": version,
+        "source": "commonroad", "name": str(scenario.scenario_id), "file": path.resolve().name,
+        "format_version": version,
         "time_step_s": src_dt, "planning_problem_id": int(problem_id), "goal": goal_meta,
     }
     scene = Scene(
@@ -240,14 +248,22 @@ def _goal_points(tree: ET.ElementTree) -> dict[tuple[int, int], np.ndarray]:
 
 
 def _read_protobuf(path: Path):
-    """(scenario, planning problem set, format) of a ``.pb`` file.
+    """(scenario, planning problem set, format, goal points) of a protobuf scenario given as a ``.pb`` file or a
+    folder.
 
     Two protobuf layouts exist: the single-file ``CommonRoad`` message of commonroad-io 2022-2023 (the format of
     ../shared/data's DEU_Starnberg-1_1_T-1.pb), which the commonroad-io releases that this importer needs no longer
-    read, and the 2024 split into map, scenario and dynamic files, whose map file commonroad-io reads alone. A
-    single-file message is identified by its header (field 1: ``ScenarioInformation`` with the version string) and
-    described by counting its top-level fields, so that a map says it is a map; a 2024 map file is read with
-    commonroad-io's map reader. Neither holds a planning problem that this importer can read."""
+    read, and the 2024 split of a scenario into a map, a dynamic (obstacles) and a scenario (planning problems)
+    file (``protobuf_scenario_files``), which commonroad-io reads together. A single-file message is identified by
+    its header (field 1: ``ScenarioInformation`` with the version string) and described by counting its top-level
+    fields, so that a map says it is a map. A folder stands for the one 2024 scenario file in it."""
+    if path.is_dir():
+        found = sorted(path.glob(f"*{PROTOBUF_SCENARIO_SUFFIX}"))
+        if len(found) != 1:
+            listed = f" ({', '.join(p.name for p in found)}): name one of them" if found else ""
+            raise CommonRoadImportError(path, f"holds {len(found)} CommonRoad 2024 protobuf scenario files "
+                                              f"(*{PROTOBUF_SCENARIO_SUFFIX}), not one{listed}")
+        path = found[0]
     check_file(path, CommonRoadImportError)
     data = path.read_bytes()
     fields = _protobuf_fields(data)
@@ -266,19 +282,110 @@ def _read_protobuf(path: Path):
                                           f"{version.decode()}, {described}): the installed commonroad-io reads "
                                           "only 2024 protobuf files; convert it to XML with commonroad-io 2023.x")
     try:
-        from commonroad.common.reader.file_reader_protobuf import ProtobufFileReaderMap
+        from commonroad.common.file_reader import CommonRoadFileReader
+        from commonroad.common.reader.file_reader_protobuf import ProtobufFileReaderDynamic, ProtobufFileReaderMap
     except ModuleNotFoundError as exc:
         raise CommonRoadImportError(path, "needs commonroad-io >= 2024.1: pip install 'interact[commonroad]'") from exc
     except ImportError as exc:  # the generated modules need protobuf 3.20 (see _read_xml)
         raise CommonRoadImportError(path, f"commonroad-io's protobuf reader does not load ({exc})") from exc
+    files = protobuf_scenario_files(path)
+    if files is None:
+        _lone_protobuf_file(path, ProtobufFileReaderMap, ProtobufFileReaderDynamic)
+    with warnings.catch_warnings():  # "Not a valid scenario ID", as in _read_xml
+        warnings.simplefilter("ignore", UserWarning)
+        try:
+            scenario, problems, _ = CommonRoadFileReader(
+                filename_map=str(files["map"]), filename_dynamic=str(files["dynamic"]),
+                filename_scenario=str(files["scenario"])).open_all()
+        except Exception as exc:  # noqa: BLE001 - the factories raise many types for bad content; name the file
+            names = ", ".join(f.name for f in files.values())
+            raise CommonRoadImportError(path, f"cannot read the 2024 protobuf scenario ({names}: "
+                                              f"{type(exc).__name__}: {exc})") from exc
+    if scenario.tags is None:
+        # 2024 keeps a scenario's tags on its planning problems; the speed-limit default reads the scenario's.
+        scenario.tags = set().union(*(p.scenario_tags or () for p in problems.planning_problem_dict.values()))
+    return scenario, problems, "2024", {}
+
+
+PROTOBUF_SCENARIO_SUFFIX = "-SC.pb"
+"""commonroad-io's name of a 2024 scenario file: ``SCENARIO_ID-SC.pb`` (planning problems) beside ``SCENARIO_ID.pb``
+(the dynamic file: obstacles, traffic light cycles) and ``COUNTRY_MAP-ID.pb`` (the map file, the scenario id's
+map part), as ``CommonRoadFileWriter`` names them."""
+_PROTOBUF_PARTS = {"map": "lanelets", "dynamic": "obstacles", "scenario": "planning problems"}
+"""What each of a 2024 scenario's files holds, for the message naming a missing one."""
+
+
+def _map_name(scenario_id: str) -> str | None:
+    """The map file's stem of a 2024 scenario id (``[C-]COUNTRY_MAP-ID_CONFIG_...`` -> ``COUNTRY_MAP-ID``, as
+    commonroad-io's ``complete_map_name``); None for an id outside that scheme."""
+    match = re.fullmatch(r"(?:C-)?([A-Z]{3}_[^_]+-\d+)_.+", scenario_id)
+    return match.group(1) if match else None
+
+
+def protobuf_scenario_files(path: Path) -> dict[str, Path] | None:
+    """The map, dynamic and scenario files {part: path} of the 2024 protobuf scenario that ``path`` (any one of
+    them) belongs to, by commonroad-io's naming (``PROTOBUF_SCENARIO_SUFFIX``); None for a file that names no
+    scenario file (a lone map or dynamic file). Raises ``CommonRoadImportError`` naming a missing file, and for a
+    map file of several scenarios."""
+    folder = path.parent
+    if path.name.endswith(PROTOBUF_SCENARIO_SUFFIX):
+        scenario_id = path.name[:-len(PROTOBUF_SCENARIO_SUFFIX)]
+    elif (folder / f"{path.stem}{PROTOBUF_SCENARIO_SUFFIX}").is_file():
+        scenario_id = path.stem
+    else:
+        users = sorted(p for p in folder.glob(f"*{PROTOBUF_SCENARIO_SUFFIX}")
+                       if _map_name(p.name[:-len(PROTOBUF_SCENARIO_SUFFIX)]) == path.stem)
+        if len(users) > 1:
+            raise CommonRoadImportError(path, f"the 2024 protobuf map file of {len(users)} scenarios "
+                                              f"({', '.join(p.name for p in users)}): name one of their files")
+        if not users:
+            return None
+        scenario_id = users[0].name[:-len(PROTOBUF_SCENARIO_SUFFIX)]
+    map_name = _map_name(scenario_id)
+    if map_name is None:
+        raise CommonRoadImportError(path, f"2024 protobuf scenario id {scenario_id!r} names no map file (expected "
+                                          "COUNTRY_MAP-ID_CONFIG_..., the map file being COUNTRY_MAP-ID.pb)")
+    files = {"map": folder / f"{map_name}.pb", "dynamic": folder / f"{scenario_id}.pb",
+             "scenario": folder / f"{scenario_id}{PROTOBUF_SCENARIO_SUFFIX}"}
+    for part, file in files.items():
+        if not file.is_file():
+            raise CommonRoadImportError(path, f"2024 protobuf scenario {scenario_id}: its {part} file "
+                                              f"({_PROTOBUF_PARTS[part]}) {file.name} is missing from {folder}")
+    return files
+
+
+def scenario_paths(folder: Path) -> list[Path]:
+    """The CommonRoad scenarios in ``folder``, one path each, sorted: every ``.xml``, every 2024 protobuf scenario
+    as its scenario file (its map and dynamic files are part of it, not scenarios of their own) and every other
+    ``.pb`` (single-file protobufs, lone map or dynamic files: the importer says what they are)."""
+    pbs = set(folder.glob("*.pb"))
+    parts = set()
+    for path in pbs:
+        if path.name.endswith(PROTOBUF_SCENARIO_SUFFIX):
+            scenario_id = path.name[:-len(PROTOBUF_SCENARIO_SUFFIX)]
+            parts |= {folder / f"{scenario_id}.pb", folder / f"{_map_name(scenario_id)}.pb"}
+    return sorted([*folder.glob("*.xml"), *(pbs - parts)])
+
+
+def _lone_protobuf_file(path: Path, map_reader, dynamic_reader) -> NoReturn:
+    """Raise the message of a 2024 file that names no scenario file: a map file (not a planning scene), a dynamic
+    file whose scenario file is missing, or no CommonRoad protobuf at all."""
     try:
-        network, _ = ProtobufFileReaderMap(str(path)).open()
-    except Exception as exc:  # noqa: BLE001 - a DecodeError or the factories' errors; name the file
-        raise CommonRoadImportError(path, f"not a CommonRoad protobuf file ({type(exc).__name__}: {exc})") from exc
-    raise CommonRoadImportError(path, f"map only, not a planning scene: a CommonRoad 2024 map file with "
-                                      f"{len(network.lanelets)} lanelets, {len(network.traffic_lights)} traffic "
-                                      "lights (the planning problem and obstacles are in its scenario and dynamic "
-                                      "files, which this importer does not combine)")
+        network, _ = map_reader(str(path)).open()
+    except Exception as exc:  # noqa: BLE001 - a DecodeError or the factories' errors; try it as a dynamic file
+        map_error = exc
+    else:
+        raise CommonRoadImportError(path, f"map only, not a planning scene: a CommonRoad 2024 map file with "
+                                          f"{len(network.lanelets)} lanelets, {len(network.traffic_lights)} traffic "
+                                          f"lights (no 2024 scenario file *{PROTOBUF_SCENARIO_SUFFIX} beside it "
+                                          "names it as its map)")
+    try:
+        dynamic_reader(str(path)).open()
+    except Exception:  # noqa: BLE001 - neither layout: report the map reader's error
+        raise CommonRoadImportError(path, f"not a CommonRoad protobuf file ({type(map_error).__name__}: "
+                                          f"{map_error})") from map_error
+    raise CommonRoadImportError(path, f"a CommonRoad 2024 dynamic file (obstacles) whose scenario file (planning "
+                                      f"problems) {path.stem}{PROTOBUF_SCENARIO_SUFFIX} is missing from {path.parent}")
 
 
 def _protobuf_fields(data: bytes) -> dict[int, list] | None:
