@@ -426,10 +426,11 @@ def _cmd_import(args) -> int:
 
         imported = import_womd(path, index, current_step=args.step)
     elif args.source == "commonroad":
-        if path.is_dir():
+        if path.is_dir() and not any(path.glob("*-SC.pb")):  # a 2024 protobuf scenario's folder imports as one
             found = sorted(p.name for p in path.glob("*.xml"))
             shown = ", ".join(found[:5]) + (", ..." if len(found) > 5 else "")
-            return _usage_error(f"import commonroad: {path} is a folder; name one CommonRoad .xml file in it"
+            return _usage_error(f"import commonroad: {path} is a folder; name one CommonRoad .xml file in it (or the "
+                                "folder of one 2024 protobuf scenario, with its -SC.pb file)"
                                 + (f" ({shown})" if found else " (it holds none)"))
         from interact.io.commonroad import import_commonroad
 

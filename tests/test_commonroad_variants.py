@@ -386,3 +386,19 @@ def assert_plans(scene: Scene) -> None:
 
     result = InteractPlanner().plan(scene)
     assert not result.fell_back, result.error
+
+
+@needs_data
+def test_the_cli_imports_a_2024_protobuf_scenario_folder(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("commonroad.common.reader.file_reader_protobuf")
+    from interact.cli import main
+
+    folder = tmp_path / "pb"
+    folder.mkdir()
+    write_protobuf_scenario(folder, monkeypatch)
+    out = tmp_path / "scene.json"
+    assert main(["import", "commonroad", str(folder), "-o", str(out)]) == 0
+    assert out.exists() and "wrote" in capsys.readouterr().out
+    (tmp_path / "empty").mkdir()
+    assert main(["import", "commonroad", str(tmp_path / "empty"), "-o", str(out)]) == 2
+    assert "-SC.pb" in capsys.readouterr().err
