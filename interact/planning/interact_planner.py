@@ -24,7 +24,7 @@ from interact.core.types import Scene, Trajectory, VehicleParams
 from interact.planning.anchors import AnchorConfig, AnchorSet, generate_anchors, route_lane_at_ego, speed_profile
 from interact.planning.cem import CEMConfig, refine
 from interact.planning.paths import current_lane
-from interact.planning.pdm_closed import braking_fallback, braking_fallbacks, obstacles_from
+from interact.planning.pdm_closed import braking_fallback, braking_fallbacks, check_trajectory, obstacles_from
 from interact.planning.result import PlanResult
 from interact.planning.safety import RearGapConfig, rear_gap_ok
 from interact.planning.score import (
@@ -193,8 +193,6 @@ class InteractPlanner:
         self._memory = None
         try:
             result = self._plan(scene, vehicle, t_start, memory)
-            from interact.planning.pdm_closed import check_trajectory  # (imported here: this method's own edit)
-
             check_trajectory(result.trajectory)  # a non-finite plan is no plan: the fallback below instead
             return result
         except Exception as exc:  # noqa: BLE001 - the planner must always return a feasible plan

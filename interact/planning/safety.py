@@ -15,7 +15,8 @@ Only agents that were not already behind the ego in its own lane at t = 0 count 
 is that follower's business), and only at steps where the ego has moved sideways by more than ``min_shift``
 from its start (it is entering another lane). Both are measured across the direction of the ego's lane at the
 ego (``lane_heading``), not across the ego's heading: an ego angled 5 deg while it merges would otherwise see its
-own-lane follower 85 m behind 7 m to the side, and its straight-on travel as a lane change. The step is unsafe if the agent is behind (x < 0) and
+own-lane follower 85 m behind 7 m to the side, and its straight-on travel as a lane change. The step is unsafe if
+the agent is behind (x < 0) and
 
     g < g_min + T_h u_a          (too short a gap at the follower's speed), or
     v_c > 0  and  v_c^2 / (2 max(g - s_0, eps)) > b_safe      (the follower would have to brake harder).
