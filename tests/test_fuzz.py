@@ -37,7 +37,7 @@ AV2_DIR = next(iter(sorted((SHARED / "av2").glob("*"))), SHARED / "av2" / "missi
 CR_FILE = SHARED / "commonroad" / "USA_US101-3_3_T-1.xml"
 
 BOUNDED = {"scene": 150, "av2": 25, "commonroad": 8, "checkpoint": 12}
-FULL = {"scene": 10_000, "av2": 2_000, "commonroad": 400, "checkpoint": 300}
+FULL = {"scene": 10_000, "av2": 2_000, "commonroad": 600, "checkpoint": 300}
 LOAD_LIMIT_S = 2.0
 PLAN_LIMIT_S = 20.0
 STATS: dict[str, float] = {}
