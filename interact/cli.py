@@ -429,9 +429,9 @@ def _cmd_import(args) -> int:
         if path.is_dir() and not any(path.glob("*-SC.pb")):  # a 2024 protobuf scenario's folder imports as one
             found = sorted(p.name for p in path.glob("*.xml"))
             shown = ", ".join(found[:5]) + (", ..." if len(found) > 5 else "")
-            return _usage_error(f"import commonroad: {path} is a folder; name one CommonRoad .xml file in it (or the "
-                                "folder of one 2024 protobuf scenario, with its -SC.pb file)"
-                                + (f" ({shown})" if found else " (it holds none)"))
+            return _usage_error(f"import commonroad: {path} is a folder; name one CommonRoad .xml file in it"
+                                + (f" ({shown})" if found else " (it holds none)")
+                                + ", or the folder of one 2024 protobuf scenario (with its -SC.pb file)")
         from interact.io.commonroad import import_commonroad
 
         imported = import_commonroad(path, **({} if args.step is None else {"ego_time_step": args.step}))
