@@ -69,7 +69,7 @@ def test_delayed_joins_keep_the_lane_first_then_reach_the_neighbour(reference):
     paths = candidate_paths(reference, config)
     assert len(paths) == len(candidate_paths(reference, AnchorConfig(join_delays=()))) + 1  # one neighbour, one delay
     lane_id, delay, xy, s, _ = paths[-1]
-    assert (lane_id, delay) == (reference.map.lanes["1_0"].left, 2.0)
+    assert (lane_id, delay) == (reference.map.lanes["1_0"].left, -2.0)  # a delayed join: minus its delay
     np.testing.assert_allclose(xy[0], [reference.ego.x, reference.ego.y])
     assert np.all(np.diff(s) > 0)
     stay = reference.ego.speed * 2.0  # 20 m along the ego's lane (y = 0) before the lateral move starts

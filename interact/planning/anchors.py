@@ -255,7 +255,8 @@ def route_lane_at_ego(scene: Scene) -> str:
 def candidate_paths(
     scene: Scene, config: AnchorConfig, here: str | None = None, route_lane: str | None = None
 ) -> list[tuple[str, float, np.ndarray, np.ndarray, float]]:
-    """Bézier-joined paths: (lane id, join time, xy (P, 2), s (P,), speed limit) per candidate path.
+    """Bézier-joined paths: (lane id, join time, xy (P, 2), s (P,), speed limit) per candidate path; a negative join
+    time is minus the delay of a delayed join (``join_delays``).
     ``here`` is the ego's current lane (``paths.current_lane``) and ``route_lane`` the route lane nearest to the
     ego (``route_lane_at_ego``); each is computed when not given."""
     ego = scene.ego
@@ -304,7 +305,8 @@ def _delayed_joins(start: np.ndarray, here_path: tuple[np.ndarray, np.ndarray, f
                    config: AnchorConfig) -> list[tuple[str, float, np.ndarray, np.ndarray, float]]:
     """``join_delays``' paths into lane ``lane_id`` (centreline xy, s): a Bézier onto the ego's lane (``here_path``:
     its centreline xy, s and the ego's arc length on it) at the delay distance, a second Bézier from there onto
-    the target lane, then the target lane. Labelled by their delay as the join time (lane id, time, xy, s, limit)."""
+    the target lane, then the target lane: (lane id, -delay, xy, s, limit), the negative join time marking a delayed
+    join (labelled ``join-after=``)."""
     here_xy, here_s, s_here = here_path
     out = []
     for delay in config.join_delays:
@@ -317,7 +319,7 @@ def _delayed_joins(start: np.ndarray, here_path: tuple[np.ndarray, np.ndarray, f
         first = bezier_join(start, mid)
         second = bezier_join(mid, np.array([p_join[0, 0], p_join[0, 1], h_join[0]]))
         path = np.concatenate([first, second[1:], xy[s > s_join + 0.5]], axis=0)
-        out.append((lane_id, delay, path, polyline_arclength(path), limit))
+        out.append((lane_id, -delay, path, polyline_arclength(path), limit))
     return out
 
 
@@ -358,7 +360,8 @@ def generate_anchors(
     for p, (lane_id, join_time, xy, s, _) in enumerate(paths):
         pos, heading = interpolate_polyline(xy, s, s_all[p * len(kappa) : (p + 1) * len(kappa)])
         refs.append(np.concatenate([pos, heading[..., None]], axis=-1))
-        labels += [f"lane={lane_id} join={join_time:.1f}s kappa={k:.1f}" for k in kappa]
+        join = f"join={join_time:.1f}s" if join_time >= 0 else f"join-after={-join_time:.1f}s"
+        labels += [f"lane={lane_id} {join} kappa={k:.1f}" for k in kappa]
         path_of += [p] * len(kappa)
     references = np.concatenate(refs, axis=0)  # (C, R+1, 3)
     state0 = state_from_ego(ego)
