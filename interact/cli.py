@@ -653,7 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON instead of the table")
     p.set_defaults(func=_cmd_latency)
 
-    p = command("bench", "closed-loop SUMO benchmark of planners on scenario suites")
+    p = command("bench", "benchmark of planners: closed loop on the SUMO suites, log replay on recorded scenes "
+                         "(commonroad:, av2:, womd:)")
     p.add_argument("--suite", required=True, help="suite name(s), comma separated (`interact scenarios list`; "
                    "commonroad:DIR / av2:DIR / womd:DIR replay recordings)")
     p.add_argument("--planner", required=True,
