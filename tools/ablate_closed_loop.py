@@ -29,15 +29,16 @@ VARIANTS = {
     "no-safety-forecast": {"safety_forecast": False},
     "no-goal-lane-bonus": {"goal_lane_bonus": 0.0},
     "no-plan-consistency": {"plan_consistency": False},
-    "constant-rate-anchors": {"anchors": "constant-rate"},
+    "constant-rate-anchors": {"anchors": {"speed_model": "constant-rate"}},
     "no-rear-gap": {"rear_gap": None},
     "no-brake-candidates": {"brake_candidate": False},
     "no-comfort-penalty": {"discomfort_penalty": 0.0, "comfort_history_steps": 0},
-    "no-curvature-cap": {"anchors": "no-curvature-cap"},
-    "no-join-delays": {"anchors": "no-join-delays"},
+    "no-curvature-cap": {"anchors": {"max_lateral_accel": 0.0, "join_max_heading_change": float("inf")}},
+    "no-join-delays": {"anchors": {"join_delays": ()}},
     "no-consistency-cost": {"consistency_weight": 0.0},
 }
-"""Variant name -> the ``InteractConfig`` fields it changes (None: ``InteractConfig.paper()``)."""
+"""Variant name -> the ``InteractConfig`` fields it changes, ``anchors`` as the ``AnchorConfig`` fields it changes
+(None: ``InteractConfig.paper()``; no-curvature-cap drops both the speed cap and the turn-capped joins)."""
 
 
 def make_config(variant: str):
@@ -47,13 +48,8 @@ def make_config(variant: str):
     changes = VARIANTS[variant]
     if changes is None:
         return InteractConfig.paper()
-    if changes.get("anchors") == "constant-rate":
-        changes = {**changes, "anchors": replace(AnchorConfig(), speed_model="constant-rate")}
-    elif changes.get("anchors") == "no-curvature-cap":  # neither the speed cap nor the turn-capped joins
-        changes = {**changes, "anchors": replace(AnchorConfig(), max_lateral_accel=0.0,
-                                                 join_max_heading_change=float("inf"))}
-    elif changes.get("anchors") == "no-join-delays":
-        changes = {**changes, "anchors": replace(AnchorConfig(), join_delays=())}
+    if "anchors" in changes:
+        changes = {**changes, "anchors": replace(AnchorConfig(), **changes["anchors"])}
     return replace(InteractConfig(), **changes)
 
 
