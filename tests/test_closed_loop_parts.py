@@ -8,9 +8,9 @@ import pytest
 
 from interact.core.comfort import comfort_signals, comfortable
 from interact.core.dynamics import StateIndex
-from interact.core.types import Agents, Trajectory
+from interact.core.types import Agents, AgentType, Trajectory
 from interact.planning.anchors import AnchorConfig, curvature_speed_cap
-from interact.planning.interact_planner import lanes_gained, shifted
+from interact.planning.interact_planner import bonus_target, lanes_gained, shifted, static_ahead_on_lane
 from interact.planning.safety import rear_gap_ok
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 from interact.scenes.synthetic import RoadSpec, Vehicle, make_scene
@@ -125,6 +125,27 @@ def test_lanes_gained_toward_the_route():
     left = scene.map.lanes[here].left
     far = scene.map.lanes[left].left
     np.testing.assert_array_equal(lanes_gained(scene, here, [here, left, far, None]), [0.0, 1.0, 2.0, 0.0])
+
+
+def test_cones_on_the_route_lane_suspend_the_goal_lane_pull_and_red_light_boxes_do_not():
+    """A construction zone: the ego passes cones in lane 1 while its route lane 0 is closed ahead by them."""
+    spec = RoadSpec(num_lanes=2, length=300.0)
+    cone = lambda s: Vehicle(0, s, 0.0, length=0.5, width=0.5, type=AgentType.STATIC)  # noqa: E731
+    scene = make_scene(spec, 1, 60.0, 10.0, goal_lane=0, vehicles=[cone(120.0), cone(125.0)])
+    here = scene.map.nearest_lane(np.array([scene.ego.x, scene.ego.y]))[0]
+    route = scene.map.lanes[here].right
+    assert route in scene.route.lane_ids and here not in scene.route.lane_ids
+    assert static_ahead_on_lane(scene, route, 8.0) and not static_ahead_on_lane(scene, here, 8.0)
+    assert bonus_target(scene, here, route, 8.0) is None  # no pull toward the cones
+    assert bonus_target(scene, here, route, None) == route  # the switch off: the old pull
+    assert not static_ahead_on_lane(scene, route, 2.0)  # beyond 30 m and 2 s at the limit: not yet closed
+    passed = make_scene(spec, 1, 140.0, 10.0, goal_lane=0, vehicles=[cone(120.0), cone(125.0)])
+    assert bonus_target(passed, here, route, 8.0) == route  # behind the ego the cones close nothing
+    clear = make_scene(spec, 1, 60.0, 10.0, goal_lane=0)
+    assert bonus_target(clear, here, route, 8.0) == route
+    light = make_scene(spec, 1, 60.0, 10.0, goal_lane=0, vehicles=[cone(120.0)])
+    light = replace(light, agents=replace(light.agents, ids=("signal:" + route,)))
+    assert bonus_target(light, here, route, 8.0) == route  # a red light's stop box closes no lane
 
 
 def test_comfort_is_one_definition_for_planner_and_metric():

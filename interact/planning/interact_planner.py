@@ -20,10 +20,10 @@ from interact.core.control import LQRConfig, track
 from interact.core.dynamics import rollout, state_from_ego, trajectory_from_states
 from interact.core.geometry import interpolate_polyline, project_to_polyline, wrap_angle
 from interact.core.timing import DT
-from interact.core.types import Scene, Trajectory, VehicleParams
+from interact.core.types import AgentType, Scene, Trajectory, VehicleParams
 from interact.planning.anchors import AnchorConfig, AnchorSet, generate_anchors, route_lane_at_ego, speed_profile
 from interact.planning.cem import CEMConfig, refine
-from interact.planning.paths import current_lane
+from interact.planning.paths import centerline_path, current_lane
 from interact.planning.pdm_closed import braking_fallback, braking_fallbacks, check_trajectory, obstacles_from
 from interact.planning.result import PlanResult
 from interact.planning.safety import RearGapConfig, rear_gap_ok
@@ -35,7 +35,7 @@ from interact.planning.score import (
     score_continuous,
     score_discrete,
 )
-from interact.planning.signals import with_signal_stops
+from interact.planning.signals import is_signal_agent, with_signal_stops
 from interact.prediction.base import Predictor
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 
@@ -116,6 +116,11 @@ class InteractConfig:
     obstacle costs nothing extra: the continuous progress term's lateral pull, 1 m per m, is worth ~0.02 of
     the score for a whole lane, too little to give up speed for a gap, so the ego stayed in its ending lane until
     the gaps were gone). With ``one_lane_at_a_time`` a path gains at most one lane."""
+    skip_closed_route_lane: bool = True
+    """No ``goal_lane_bonus`` toward a route lane that static objects (cones, barriers) close within
+    ``output_steps`` of driving (``bonus_target``, ``static_ahead_on_lane``; ours): in a construction zone whose
+    cones close the route lane, the ego has left the route to pass them, and the bonus pulled its plans back
+    toward the cones."""
     discomfort_penalty: float = 0.1
     """Subtracted from the selection key of a candidate whose executed trajectory, after the ego's last
     ``comfort_history_steps`` states, breaks a discrete comfort bound (ours: comfort is a preference below the
@@ -373,8 +378,10 @@ class InteractPlanner:
             first = 0 if scene.timestep - len(past) <= 0 else edge
             comfort_ok = comfortable(joined, ctx.dt, vehicle.rear_axle_to_center, first, -edge)
         key = continuous.total[pick] - cfg.discomfort_penalty * ~comfort_ok
-        if cfg.goal_lane_bonus > 0.0 and here not in scene.route.lane_ids:  # a lane change the route demands
-            key += cfg.goal_lane_bonus * lanes_gained(scene, here, lanes, route_lane)
+        if cfg.goal_lane_bonus > 0.0:
+            target = bonus_target(scene, here, route_lane, steps * DT if cfg.skip_closed_route_lane else None)
+            if target is not None:
+                key += cfg.goal_lane_bonus * lanes_gained(scene, here, lanes, target)
         if memory is not None:
             key += cfg.lane_hysteresis * np.array([lane is not None and lane == memory.lane_id for lane in lanes])
             key += cfg.previous_bonus * np.array([kind == "previous" for kind in kinds])
@@ -444,6 +451,37 @@ def lanes_gained(scene: Scene, here: str, lanes: list[str | None], target: str |
     if here not in steps:
         return np.zeros(len(lanes))
     return np.array([steps[here] - steps[lane] if lane in steps else 0.0 for lane in lanes], dtype=float)
+
+
+def bonus_target(scene: Scene, here: str, route_lane: str | None, closed_within_s: float | None) -> str | None:
+    """The lane ``goal_lane_bonus`` pulls toward, or None: the route lane beside the ego (``route_lane``) while the
+    ego's lane ``here`` is off the route, unless (with ``closed_within_s`` [s], ``skip_closed_route_lane``) static
+    objects close that route lane within that much driving (``static_ahead_on_lane``)."""
+    if route_lane is None or here in scene.route.lane_ids:
+        return None
+    if closed_within_s is not None and static_ahead_on_lane(scene, route_lane, closed_within_s):
+        return None
+    return route_lane
+
+
+def static_ahead_on_lane(scene: Scene, lane_id: str, seconds: float, min_distance: float = 30.0) -> bool:
+    """Whether the footprint of a static agent (``AgentType.STATIC``: cones, barriers, not a red light's stop box;
+    its width across the lane)
+    overlaps lane ``lane_id`` or its successors (``paths.centerline_path``) between the ego's projection and
+    ``seconds`` of driving at max(ego speed, the lane's limit) ahead (at least ``min_distance`` [m])."""
+    agents = scene.agents
+    static = (agents.types == AgentType.STATIC) & agents.valid[:, -1] & ~is_signal_agent(agents.ids)
+    if not np.any(static):
+        return False
+    lane = scene.map.lanes[lane_id]
+    ego = scene.ego
+    reach = max(min_distance, seconds * max(ego.speed, lane.speed_limit or 0.0))
+    s_ego = float(project_to_polyline(np.array([[ego.x, ego.y]]), lane.centerline, lane.arclength)[0][0])
+    xy, s = centerline_path(scene, lane_id, s_ego + reach)
+    points = np.stack([agents.x[static, -1], agents.y[static, -1]], axis=-1)
+    s_obj, d_obj = project_to_polyline(points, xy, s)
+    overlaps = np.abs(d_obj) < 0.5 * (float(np.min(lane.width)) + agents.width[static])
+    return bool(np.any((s_obj > s_ego) & (s_obj < s_ego + reach) & overlaps))
 
 
 def lane_heading_at_ego(scene: Scene, lane_id: str) -> float:

@@ -84,10 +84,12 @@ from interact.sim.network import (
 from interact.sim.objects import CONE_SIZE, Jaywalker, StaticObject
 from interact.sim.sumo_map import road_map_from_net
 
-SUITE_VERSION = 4
+SUITE_VERSION = 5
 """Version of the suites and the spawning rule (2: the six special / nominal types, traffic in several groups,
 runs end at the goal; 3: SUMO lane changes last 3 s instead of one step, ``engine.SUMO_OPTIONS``; 4: 90
-lane-change and 30 of every other type, the ``tune`` suite on the reserved ``TUNING_SEED_OFFSET`` seeds). The
+lane-change and 30 of every other type, the ``tune`` suite on the reserved ``TUNING_SEED_OFFSET`` seeds; 5: the
+construction zone's cone line stands inside the closed lane, as its docstring always said, where version 4 put it
+0.3 m inside the open lane and left a 2.95 m lane for a 2.3 m wide ego). The
 version seeds every draw (``spawn_traffic``, ``_seed_rng``), so a bump re-draws the traffic of every scenario, the
 ones whose ids it keeps included."""
 
@@ -416,7 +418,7 @@ def construction_cones(lane_width: float = 3.5) -> tuple[StaticObject, ...]:
     """Cones closing lane 0 of ``work_zone_road`` (2 lanes, lane 0 centred at y = -1.5 lane widths): a taper over
     ``CONE_TAPER`` from the lane's right border to its left border at the zone's start, then a line along the left
     border every ``CONE_SPACING`` to the zone's end (cone centres half a cone inside the lane)."""
-    inner = -lane_width + 0.5 * CONE_SIZE + 0.05
+    inner = -lane_width - 0.5 * CONE_SIZE - 0.05
     outer = -2.0 * lane_width + 0.5 * CONE_SIZE + 0.05
     taper = np.linspace(0.0, 1.0, int(CONE_TAPER / CONE_SPACING) + 2)
     heading = float(np.arctan2(inner - outer, CONE_TAPER))
