@@ -71,7 +71,7 @@ def test_rear_gap_check_measures_across_the_lane_not_the_angled_ego():
     assert rear_gap_ok(along[None], np.array([0]), prediction, s, vehicle, lane_heading=0.0)[0]
 
 
-def test_braking_forecast_extrapolates_only_braking_leaders_and_only_for_a_while():
+def test_braking_forecast_extrapolates_only_braking_leaders_or_cars_beside_and_only_for_a_while():
     spec = RoadSpec(num_lanes=2, length=300.0)
     scene = make_scene(spec, 0, 50.0, 10.0, vehicles=[Vehicle(0, 80.0, 10.0), Vehicle(1, 80.0, 10.0)])
     a = scene.agents
@@ -89,6 +89,12 @@ def test_braking_forecast_extrapolates_only_braking_leaders_and_only_for_a_while
     assert travelled == pytest.approx(10.0 * 2.0 - 0.5 * 4.0 * 4.0 + 2.0 * 2.0)
     plain = ConstantVelocityPredictor().predict(braking, np.zeros((1, 41, 7)), 40)
     np.testing.assert_allclose(plain.velocity[0, 0, -1], [10.0, 0.0])
+    # With the beside zone the car braking in the neighbour lane keeps braking too; an oncoming car never does.
+    beside = ConstantVelocityPredictor(keep_braking=True, beside_half_width=5.5)
+    np.testing.assert_allclose(beside.braking(braking), [-4.0, -4.0])
+    flipped = braking.agents.heading + np.array([[0.0], [np.pi]])
+    oncoming = replace(braking, agents=replace(braking.agents, heading=flipped))
+    np.testing.assert_allclose(beside.braking(oncoming), [-4.0, 0.0])
 
 
 def test_curvature_cap_slows_for_a_turn_ahead_in_time():

@@ -76,6 +76,11 @@ class InteractConfig:
     keep_braking=True)``) that the anchors' IDM leaders and ranking use, and under which a final candidate must
     not collide at fault to be admissible (ours: a constant-velocity forecast carries a braking leader's current
     speed on, so the gap closes faster than any plan expects; most lane-change collisions were that)."""
+    safety_forecast_beside: float = 5.5
+    """[m] With ``safety_forecast``, same-direction agents beside the ego or ahead in its neighbour lanes within this
+    lateral distance keep braking as well (``ConstantVelocityPredictor(beside_half_width=)``; 0: only the leaders
+    in the ego's lane; ours: tune lane changes 0.915 -> 0.959 on 30 runs, where the ego had crept into the side of
+    a car that stopped beside it to let it in)."""
     stop_at_signals: bool = True
     """Red (and stoppable amber) lights as stopped objects at their stop lines (``planning.signals``, nuPlan /
     PDM-Closed's rule; the paper is silent, and PDM-Closed does the same here, so the comparison is fair)."""
@@ -179,7 +184,8 @@ class InteractPlanner:
         self.config = config if config is not None else InteractConfig()
         self.predictor = predictor if predictor is not None else ConstantVelocityPredictor()
         self.vehicle = vehicle
-        self._cv = ConstantVelocityPredictor(keep_braking=self.config.safety_forecast)
+        self._cv = ConstantVelocityPredictor(keep_braking=self.config.safety_forecast,
+                                             beside_half_width=self.config.safety_forecast_beside)
         self._memory: _Memory | None = None
 
     def reset(self) -> None:

@@ -22,18 +22,26 @@ class ConstantVelocityPredictor:
     stands or for ``brake_duration`` [s], whichever comes first, then keeps its speed:
     ``t' = min(t, t_b)``, ``t_b = min(-|v| / a, brake_duration)``,
     ``d(t) = |v| t' + a t'^2 / 2 + (|v| + a t_b)(t - t')``.
-    Only the ego's leaders: traffic beside it brakes to let others in and would block every merge if it kept on;
-    and only for a while, as a brief touch of the brakes is no stop (the next cycle sees a lasting one again)."""
+    With ``beside_half_width`` > 0, also the same-direction agents (heading within 45 deg of the ego's) beside the
+    ego or ahead of it in the neighbour lanes (``x > beside_from``, ``|y| < beside_half_width``): a car in the
+    target lane that brakes to a stop alongside the ego is a box the ego must not steer into, where constant
+    velocity moves it on and out of the way (tune lane change s2011: the ego crept into the side of a car that
+    had stopped to let it in). Only for a while, as a brief touch of the brakes is no stop (the next cycle sees
+    a lasting one again); the first version, which extrapolated every braking agent to a stop, blocked merges
+    behind cars that slowed to let the ego in."""
 
     name = "cv"
 
     def __init__(self, keep_braking: bool = False, decel_window: int = 5, min_decel: float = 0.5,
-                 ahead_half_width: float = 2.0, brake_duration: float = 2.0):
+                 ahead_half_width: float = 2.0, brake_duration: float = 2.0, beside_half_width: float = 0.0,
+                 beside_from: float = -5.0):
         self.keep_braking = keep_braking
         self.decel_window = decel_window
         self.min_decel = min_decel
         self.ahead_half_width = ahead_half_width
         self.brake_duration = brake_duration
+        self.beside_half_width = beside_half_width
+        self.beside_from = beside_from
 
     def braking(self, scene: Scene) -> np.ndarray:
         """(A,) the deceleration a <= 0 [m/s^2] each agent keeps (0 unless ``keep_braking`` and braking now)."""
@@ -48,7 +56,10 @@ class ConstantVelocityPredictor:
         lon = dx * np.cos(ego.heading) + dy * np.sin(ego.heading)
         lat = -dx * np.sin(ego.heading) + dy * np.cos(ego.heading)
         ok = a.valid[:, -1] & a.valid[:, -1 - k] & (a.types != AgentType.STATIC)
-        ok &= (lon > 0.0) & (np.abs(lat) < self.ahead_half_width)
+        leader = (lon > 0.0) & (np.abs(lat) < self.ahead_half_width)
+        same_direction = np.cos(a.heading[:, -1] - ego.heading) > np.cos(0.25 * np.pi)
+        beside = (lon > self.beside_from) & (np.abs(lat) < self.beside_half_width) & same_direction
+        ok &= leader | beside
         return np.where(ok & (rate < -self.min_decel), rate, 0.0)
 
     def predict(
