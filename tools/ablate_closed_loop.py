@@ -36,6 +36,8 @@ VARIANTS = {
     "no-curvature-cap": {"anchors": {"max_lateral_accel": 0.0, "join_max_heading_change": float("inf")}},
     "no-join-delays": {"anchors": {"join_delays": ()}},
     "no-consistency-cost": {"consistency_weight": 0.0},
+    "no-forecast-beside": {"safety_forecast_beside": 0.0},
+    "no-closed-route-skip": {"skip_closed_route_lane": False},
 }
 """Variant name -> the ``InteractConfig`` fields it changes, ``anchors`` as the ``AnchorConfig`` fields it changes
 (None: ``InteractConfig.paper()``; no-curvature-cap drops both the speed cap and the turn-capped joins)."""
