@@ -319,3 +319,15 @@ def test_special_scenarios_spawn_collision_free_and_sumo_inserts_them(suite, tmp
         assert types[p.id] == AgentType.PEDESTRIAN
     for v in specs[0].parked:
         assert types[v.id] == AgentType.VEHICLE
+
+
+def test_construction_cones_stand_inside_the_closed_lane_only():
+    """The cones close lane 0 of ``work_zone_road`` (y in [-7, -3.5] for 3.5 m lanes) and leave lane 1 its full
+    width: every cone's footprint lies inside lane 0 (suites version 4 put the zone's line 0.3 m into lane 1)."""
+    from interact.sim.objects import CONE_SIZE
+    from interact.sim.scenarios import construction_cones
+
+    cones = construction_cones(3.5)
+    y = np.array([c.y for c in cones])
+    assert np.all(y - 0.5 * CONE_SIZE > -7.0) and np.all(y + 0.5 * CONE_SIZE < -3.5)
+    assert y[0] < -6.0 and np.all(y[-5:] > -4.0)  # a taper from the right border to a line along the left one
