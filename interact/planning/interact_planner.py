@@ -472,9 +472,9 @@ def bonus_target(scene: Scene, here: str, route_lane: str | None, closed_within_
 
 def static_ahead_on_lane(scene: Scene, lane_id: str, seconds: float, min_distance: float = 30.0) -> bool:
     """Whether the footprint of a static agent (``AgentType.STATIC``: cones, barriers, not a red light's stop box;
-    its width across the lane)
-    overlaps lane ``lane_id`` or its successors (``paths.centerline_path``) between the ego's projection and
-    ``seconds`` of driving at max(ego speed, the lane's limit) ahead (at least ``min_distance`` [m])."""
+    its width across the lane) overlaps lane ``lane_id`` or its successors (``paths.centerline_path``) between the
+    ego's projection and ``seconds`` of driving at max(ego speed, the lane's limit) ahead (at least
+    ``min_distance`` [m])."""
     agents = scene.agents
     static = (agents.types == AgentType.STATIC) & agents.valid[:, -1] & ~is_signal_agent(agents.ids)
     if not np.any(static):
