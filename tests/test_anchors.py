@@ -11,6 +11,7 @@ from interact.planning.anchors import (
     candidate_paths,
     farthest_point_sampling,
     generate_anchors,
+    offset_join,
     speed_profile,
 )
 from interact.planning.cem import CEMConfig
@@ -116,3 +117,15 @@ def test_farthest_point_sampling_greedy_maxmin():
         prev = chosen[:i]
         nearest = dist[:, prev].min(axis=1)
         assert nearest[chosen[i]] == pytest.approx(nearest.max())
+
+
+def test_offset_join_follows_a_curving_lane_from_the_ego_offset_to_its_centreline():
+    """On a quarter circle of radius 10 m, the offset join starts 0.6 m left of the centreline (where the ego is)
+    and ends on it, each point at the faded offset from the curve, where a Bézier chord would cut inside."""
+    angle = np.linspace(-0.5 * np.pi, 0.0, 200)
+    xy = np.stack([10.0 * np.cos(angle), 10.0 + 10.0 * np.sin(angle)], axis=-1)  # from (0, 0) heading east, left turn
+    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+    path = offset_join(xy, s, 0.0, 0.6, 12.0)
+    radius = np.hypot(path[:, 0], path[:, 1] - 10.0)  # distance from the circle's centre
+    u = np.linspace(0.0, 1.0, len(path))
+    np.testing.assert_allclose(10.0 - radius, 0.6 * (1 - 3 * u**2 + 2 * u**3), atol=1e-3)

@@ -90,6 +90,12 @@ class AnchorConfig:
     """r_max [rad/s] of the curvature cap (ours: below nuPlan's 0.95 comfort bound)."""
     curve_decel: float = 2.0
     """b_c [m/s^2] of the curvature cap's look-ahead: how early the ego slows for a turn (ours)."""
+    own_lane_offset_join: bool = False
+    """Join the ego's own lane along its centreline, shifted sideways by the ego's offset from it, the offset fading
+    with a smoothstep to 0 over the join distance (a Frenet-frame join; ours), instead of a cubic Bézier chord to the
+    join point. Where the lane curves from the ego on (a junction connector), the chord keeps straight longer than
+    the lane, and plans ran 0.5-0.8 m outside a left turn (tune unprotected-turn s2210). Neighbour lanes keep the
+    Bézier. Off by default until judged by a full paired benchmark."""
     join_max_heading_change: float = 0.35
     """[rad] a join point lies before its lane turns by more than this (about 20 deg; ours: the paper's fixed
     look-ahead times bridged 8 m-radius junction turns); ``inf`` disables."""
@@ -276,7 +282,7 @@ def candidate_paths(
             continue
         seen.add(lane_id)
         xy, s = centerline_path(scene, lane_id, length)
-        s_ego, _ = project_to_polyline(start[None, :2], xy, s)
+        s_ego, d_ego = project_to_polyline(start[None, :2], xy, s)
         limit = road.lanes[lane_id].speed_limit or config.fallback_speed_limit
         reach = _turn_distance(xy, s, float(s_ego[0]), config.join_max_heading_change)
         used: list[float] = []
@@ -288,8 +294,11 @@ def candidate_paths(
                 continue  # capped joins collapse onto one path
             used.append(distance)
             s_join = float(s_ego[0]) + distance
-            p_join, h_join = interpolate_polyline(xy, s, np.array([s_join]))
-            curve = bezier_join(start, np.array([p_join[0, 0], p_join[0, 1], h_join[0]]))
+            if config.own_lane_offset_join and lane_id == here:
+                curve = offset_join(xy, s, float(s_ego[0]), float(d_ego[0]), s_join)
+            else:
+                p_join, h_join = interpolate_polyline(xy, s, np.array([s_join]))
+                curve = bezier_join(start, np.array([p_join[0, 0], p_join[0, 1], h_join[0]]))
             rest = xy[s > s_join + 0.5]
             path = np.concatenate([curve, rest], axis=0)
             out.append((lane_id, join_time, path, polyline_arclength(path), limit))
@@ -298,6 +307,18 @@ def candidate_paths(
         elif config.join_delays:
             out += _delayed_joins(start, here_path, lane_id, xy, s, limit, ego.speed, config)
     return out
+
+
+def offset_join(xy: np.ndarray, s: np.ndarray, s_from: float, offset: float, s_to: float, num: int = 32) -> np.ndarray:
+    """``num`` points (num, 2) [m] of the centreline (xy (P, 2), s (P,)) between arc lengths ``s_from`` and ``s_to``,
+    moved to the left by ``offset * (1 - 3 u^2 + 2 u^3)``, u = (s - s_from) / (s_to - s_from): the ego's lateral
+    offset (left positive) at the start, fading smoothly (zero slope at both ends) to the centreline at the join
+    point."""
+    s_q = np.linspace(s_from, s_to, num)
+    u = (s_q - s_from) / max(s_to - s_from, 1e-9)
+    pos, heading = interpolate_polyline(xy, s, s_q)
+    shift = offset * (1.0 - 3.0 * u**2 + 2.0 * u**3)
+    return pos + shift[:, None] * np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
 
 
 def _delayed_joins(start: np.ndarray, here_path: tuple[np.ndarray, np.ndarray, float], lane_id: str,
