@@ -94,8 +94,9 @@ class AnchorConfig:
     """Join the ego's own lane along its centreline, shifted sideways by the ego's offset from it, the offset fading
     with a smoothstep to 0 over the join distance (a Frenet-frame join; ours), instead of a cubic Bézier chord to the
     join point. Where the lane curves from the ego on (a junction connector), the chord keeps straight longer than
-    the lane, and plans ran 0.5-0.8 m outside a left turn (tune unprotected-turn s2210). Neighbour lanes keep the
-    Bézier. Off by default until judged by a full paired benchmark."""
+    the lane, and plans ran 0.5-0.8 m outside a left turn (tune unprotected-turn s2210). Only where the lane turns by
+    more than ``OFFSET_JOIN_MIN_TURN`` within the join distance; neighbour lanes keep the Bézier. Off by default
+    until judged by a full paired benchmark."""
     join_max_heading_change: float = 0.35
     """[rad] a join point lies before its lane turns by more than this (about 20 deg; ours: the paper's fixed
     look-ahead times bridged 8 m-radius junction turns); ``inf`` disables."""
@@ -180,6 +181,8 @@ def speed_profile(
     return v, s
 
 
+OFFSET_JOIN_MIN_TURN = 0.1
+"""[rad] ``own_lane_offset_join`` applies where the own lane turns by more than this within the join distance."""
 MIN_CAPPED_JOIN = 3.0
 """[m] shortest join when a turn caps it (ours: a shorter Bézier chord asks for more steering than the bicycle's
 rate limit gives)."""
@@ -294,7 +297,8 @@ def candidate_paths(
                 continue  # capped joins collapse onto one path
             used.append(distance)
             s_join = float(s_ego[0]) + distance
-            if config.own_lane_offset_join and lane_id == here:
+            curving = _turn_distance(xy, s, float(s_ego[0]), OFFSET_JOIN_MIN_TURN) < distance
+            if config.own_lane_offset_join and lane_id == here and curving:
                 curve = offset_join(xy, s, float(s_ego[0]), float(d_ego[0]), s_join)
             else:
                 p_join, h_join = interpolate_polyline(xy, s, np.array([s_join]))
