@@ -297,8 +297,8 @@ def candidate_paths(
                 continue  # capped joins collapse onto one path
             used.append(distance)
             s_join = float(s_ego[0]) + distance
-            curving = _turn_distance(xy, s, float(s_ego[0]), OFFSET_JOIN_MIN_TURN) < distance
-            if config.own_lane_offset_join and lane_id == here and curving:
+            if (config.own_lane_offset_join and lane_id == here
+                    and _turn_distance(xy, s, float(s_ego[0]), OFFSET_JOIN_MIN_TURN) < distance):  # the lane curves
                 curve = offset_join(xy, s, float(s_ego[0]), float(d_ego[0]), s_join)
             else:
                 p_join, h_join = interpolate_polyline(xy, s, np.array([s_join]))
