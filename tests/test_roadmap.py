@@ -120,6 +120,19 @@ def _lane(lane_id: str, pts, successors=(), predecessors=()) -> Lane:
     return Lane(lane_id, pts, width, 10.0, successors=tuple(successors), predecessors=tuple(predecessors))
 
 
+def test_a_kinked_centreline_covers_the_outer_side_of_its_vertex():
+    """A junction connector with a 45 deg kink (SUMO's internal lanes have a few vertices): the lane holds every
+    point within its half-width of the centreline, including the wedge outside the vertex, which per-segment
+    normals left out (an ego driving there read as in another lane, and its direction as wrong-way)."""
+    road = RoadMap({"kink": _lane("kink", [[0, 0], [10, 0], [10 + 10 * np.sqrt(0.5), 10 * np.sqrt(0.5)]])})
+    outer = np.radians(-90.0 + 22.5)  # the bisector on the outer (right) side of the left kink at (10, 0)
+    for radius in (0.5, 1.0, 1.4):
+        p = np.array([[10.0, 0.0]]) + radius * np.array([[np.cos(outer), np.sin(outer)]])
+        assert road.lanes_at(p)[0, 0] == 0, radius
+        assert road.is_drivable(p).all() and road.signed_distance(p)[0] < 0.0, radius
+    assert road.lanes_at(np.array([[10.0 + 2.0 * np.cos(outer), 2.0 * np.sin(outer)]]))[0, 0] == -1  # beyond 1.75 m
+
+
 def test_follow_at_a_fork_prefers_the_route_else_the_straightest():
     road = RoadMap({
         "a": _lane("a", [[0, 0], [20, 0]], successors=("left", "straight")),
