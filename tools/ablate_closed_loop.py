@@ -38,11 +38,10 @@ VARIANTS = {
     "no-consistency-cost": {"consistency_weight": 0.0},
     "no-forecast-beside": {"safety_forecast_beside": 0.0},
     "no-closed-route-skip": {"skip_closed_route_lane": False},
-    "own-lane-offset-join": {"anchors": {"own_lane_offset_join": True}},
+    "no-own-lane-offset-join": {"anchors": {"own_lane_offset_join": False}},
 }
 """Variant name -> the ``InteractConfig`` fields it changes, ``anchors`` as the ``AnchorConfig`` fields it changes
-(None: ``InteractConfig.paper()``; no-curvature-cap drops both the speed cap and the turn-capped joins;
-own-lane-offset-join turns on a switch that is off by default)."""
+(None: ``InteractConfig.paper()``; no-curvature-cap drops both the speed cap and the turn-capped joins)."""
 
 
 def make_config(variant: str):

@@ -90,13 +90,14 @@ class AnchorConfig:
     """r_max [rad/s] of the curvature cap (ours: below nuPlan's 0.95 comfort bound)."""
     curve_decel: float = 2.0
     """b_c [m/s^2] of the curvature cap's look-ahead: how early the ego slows for a turn (ours)."""
-    own_lane_offset_join: bool = False
+    own_lane_offset_join: bool = True
     """Join the ego's own lane along its centreline, shifted sideways by the ego's offset from it, the offset fading
-    with a smoothstep to 0 over the join distance (a Frenet-frame join; ours), instead of a cubic Bézier chord to the
+    with a smoothstep to 0 over the join distance (a Frenet-frame join; ours), instead of a cubic Bezier chord to the
     join point. Where the lane curves from the ego on (a junction connector), the chord keeps straight longer than
     the lane, and plans ran 0.5-0.8 m outside a left turn (tune unprotected-turn s2210). Only where the lane turns by
-    more than ``OFFSET_JOIN_MIN_TURN`` within the join distance; neighbour lanes keep the Bézier. Off by default
-    until judged by a full paired benchmark."""
+    more than ``OFFSET_JOIN_MIN_TURN`` within the join distance; neighbour lanes keep the Bezier. Tune
+    unprotected turns (30 runs, after the lane-raster fix of 2026-12-22): 0.937 -> 0.968, at-fault collisions
+    1 -> 0; False is the paper's Bezier join."""
     join_max_heading_change: float = 0.35
     """[rad] a join point lies before its lane turns by more than this (about 20 deg; ours: the paper's fixed
     look-ahead times bridged 8 m-radius junction turns); ``inf`` disables."""
@@ -123,7 +124,8 @@ class AnchorConfig:
         """The paper's literal anchor generation (Sec. III-A): Eq. 1-2 speed profiles, fixed join times, the
         route lane as a path wherever it is, farthest-point sampling over all candidates."""
         return cls(speed_model="constant-rate", max_lateral_accel=0.0, join_max_heading_change=float("inf"),
-                   one_lane_at_a_time=False, admissible_first=False, lane_coverage=False, join_delays=())
+                   one_lane_at_a_time=False, admissible_first=False, lane_coverage=False, join_delays=(),
+                   own_lane_offset_join=False)
 
     def __post_init__(self) -> None:
         if any(not delay > 0.0 for delay in self.join_delays):
