@@ -8,10 +8,17 @@ import pytest
 
 from interact.core.comfort import comfort_signals, comfortable
 from interact.core.dynamics import StateIndex
-from interact.core.types import Agents, AgentType, Trajectory
+from interact.core.roadmap import Lane, LaneKind, RoadMap
+from interact.core.types import Agents, AgentType, Trajectory, VehicleParams
 from interact.planning.anchors import AnchorConfig, curvature_speed_cap
-from interact.planning.interact_planner import bonus_target, lanes_gained, shifted, static_ahead_on_lane
-from interact.planning.safety import rear_gap_ok
+from interact.planning.interact_planner import (
+    bonus_target,
+    lanes_gained,
+    selection_tiers,
+    shifted,
+    static_ahead_on_lane,
+)
+from interact.planning.safety import rear_gap_ok, stops_inside_junction
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
 from interact.scenes.synthetic import RoadSpec, Vehicle, make_scene
 
@@ -163,3 +170,39 @@ def test_comfort_is_one_definition_for_planner_and_metric():
     np.testing.assert_array_equal(comfortable(states, 0.1, 1.5), [True, False])
     assert comfortable(states[1], 0.1, 1.5, first=0, last=20)  # the braking lies outside this window
 
+
+
+def test_a_stop_inside_a_junction_connector_is_flagged_only_before_the_ego_enters():
+    """Gap acceptance: of two plans from 10 m before a connector, the one that stops 5 m into it is flagged and the
+    one that stops 3 m before its entry is not; once the ego is inside, no plan is (it has to drive out)."""
+    width = np.full(2, 3.5)
+    road = RoadMap({
+        "in": Lane("in", np.array([[0.0, 0.0], [30.0, 0.0]]), width, 10.0, successors=("x",)),
+        "x": Lane("x", np.array([[30.0, 0.0], [50.0, 0.0]]), width, 10.0, kind=LaneKind.CONNECTOR,
+                  predecessors=("in",)),
+    })
+    vehicle = VehicleParams()
+
+    def plan(x_start: float, x_stop: float) -> np.ndarray:
+        states = np.zeros((41, 7))
+        travel = np.minimum(np.linspace(0.0, 1.0, 41) * 2.0, 1.0)  # stopped for the second half
+        rear = x_start + travel * (x_stop - x_start) - vehicle.rear_axle_to_center  # centre at x_start .. x_stop
+        states[:, StateIndex.X] = rear
+        states[:, StateIndex.SPEED] = np.where(travel < 1.0, 3.0, 0.0)
+        return states
+
+    before = 20.0  # the ego's centre 10 m before the connector
+    flagged = stops_inside_junction(np.stack([plan(before, 35.0), plan(before, 27.0)]), road, vehicle)
+    np.testing.assert_array_equal(flagged, [True, False])
+    assert not stops_inside_junction(np.stack([plan(32.0, 40.0)]), road, vehicle).any()
+
+
+def test_a_ttc_kept_only_by_braking_past_the_limit_earns_no_ttc_tier():
+    """Strict selection's tiers: admissible with TTC kept 3, admissible 2, a positive discrete score 1, else 0; with
+    ``ttc_max_decel`` a hard stop that keeps the TTC ranks with the admissible plans that do not."""
+    admissible = np.array([True, True, True, False, False])
+    ttc_kept = np.array([True, True, False, True, False])
+    positive = np.array([True, True, True, True, False])
+    min_accel = np.array([-2.0, -6.0, -1.0, -1.0, 0.0])  # candidate 1 keeps its TTC by braking at 6 m/s^2
+    np.testing.assert_array_equal(selection_tiers(admissible, ttc_kept, positive, min_accel), [3, 3, 2, 1, 0])
+    np.testing.assert_array_equal(selection_tiers(admissible, ttc_kept, positive, min_accel, 4.05), [3, 2, 2, 1, 0])

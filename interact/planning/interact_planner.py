@@ -17,7 +17,7 @@ import numpy as np
 
 from interact.core.comfort import JERK_WINDOW, comfortable
 from interact.core.control import LQRConfig, track
-from interact.core.dynamics import rollout, state_from_ego, trajectory_from_states
+from interact.core.dynamics import StateIndex, rollout, state_from_ego, trajectory_from_states
 from interact.core.geometry import interpolate_polyline, project_to_polyline, wrap_angle
 from interact.core.timing import DT
 from interact.core.types import AgentType, Scene, Trajectory, VehicleParams
@@ -26,7 +26,7 @@ from interact.planning.cem import CEMConfig, refine
 from interact.planning.paths import centerline_path, current_lane
 from interact.planning.pdm_closed import braking_fallback, braking_fallbacks, check_trajectory, obstacles_from
 from interact.planning.result import PlanResult
-from interact.planning.safety import RearGapConfig, rear_gap_ok
+from interact.planning.safety import RearGapConfig, rear_gap_ok, stops_inside_junction
 from interact.planning.score import (
     ScoreConfig,
     ScoreTerms,
@@ -104,6 +104,14 @@ class InteractConfig:
     hard_brake_decel: float = 6.0
     """Deceleration [m/s^2] of a second, harder stop among the candidates (ours; the CEM's bound): chosen only
     when nothing more comfortable keeps clear, since comfort ranks below safety in the tiers."""
+    junction_stop_penalty: float = 0.0
+    """Subtracted from the selection key of a candidate that stops inside a junction connector the ego has not
+    entered yet (``safety.stops_inside_junction``; gap acceptance, ours; 0: off): among the plans of the best tier,
+    waiting at the entry beats creeping in and stopping in the conflict zone."""
+    ttc_tier_max_decel: float = float("inf")
+    """[m/s^2] A candidate whose execution brakes harder than this does not earn the TTC tier of
+    ``strict_selection`` (ours; inf: off): keeping a predicted TTC only by a hard stop broke the comfort bound,
+    while the TTC the constant-velocity forecast of a crossing pedestrian predicted did not happen."""
     rear_gap: RearGapConfig | None = field(default_factory=RearGapConfig)
     """Rear-gap check of lane-change candidates (``interact.planning.safety``); None disables it (ours)."""
     plan_consistency: bool = True
@@ -370,9 +378,8 @@ class InteractPlanner:
                                       lane_heading=lane_heading_at_ego(scene, here))
         if safety_ctx is not None:  # no at-fault collision with braking agents that keep braking either
             admissible &= score_discrete(executed[None], safety_ctx, norm).no_collision[0] >= 1.0
-        # Tiers: admissible (gates + rear gap) with TTC kept 3, admissible 2, inadmissible with a positive discrete
-        # score (a static-object graze) 1, the rest 0.
-        tier = np.where(admissible, 2 + (discrete.ttc[pick] >= 1.0), np.where(discrete.total[pick] > 0.0, 1, 0))
+        tier = selection_tiers(admissible, discrete.ttc[pick] >= 1.0, discrete.total[pick] > 0.0,
+                               executed[:, :, StateIndex.ACCEL].min(axis=-1), cfg.ttc_tier_max_decel)
         comfort_ok = discrete.comfort[pick] >= 1.0
         if cfg.comfort_history_steps > 0:
             # nuPlan's run-level comfort filters over the ego's past joined to each executed candidate. The filters
@@ -384,6 +391,8 @@ class InteractPlanner:
             first = 0 if scene.timestep - len(past) <= 0 else edge
             comfort_ok = comfortable(joined, ctx.dt, vehicle.rear_axle_to_center, first, -edge)
         key = continuous.total[pick] - cfg.discomfort_penalty * ~comfort_ok
+        if cfg.junction_stop_penalty > 0.0:
+            key -= cfg.junction_stop_penalty * stops_inside_junction(executed, scene.map, vehicle)
         if cfg.goal_lane_bonus > 0.0:
             target = bonus_target(scene, here, route_lane, steps * DT if cfg.skip_closed_route_lane else None)
             if target is not None:
@@ -434,6 +443,16 @@ class _Choice:
     controls: np.ndarray | None
     candidates: tuple[tuple[str, str | None, int, float], ...]
     """Per final candidate (strict selection): kind, lane, tier and selection key (NaN outside the best tier)."""
+
+
+def selection_tiers(admissible: np.ndarray, ttc_kept: np.ndarray, positive: np.ndarray, min_accel: np.ndarray,
+                    ttc_max_decel: float = float("inf")) -> np.ndarray:
+    """(C,) tier of each final candidate in ``strict_selection``: 3 admissible (gates + rear gap) with the discrete
+    TTC kept, and kept without braking harder than ``ttc_max_decel`` [m/s^2] (its executed acceleration ``min_accel``
+    [m/s^2] stays above ``-ttc_max_decel``; ``InteractConfig.ttc_tier_max_decel``); 2 admissible; 1 inadmissible with
+    a positive discrete score (a static-object graze); 0 the rest."""
+    ttc_kept = ttc_kept & (min_accel > -ttc_max_decel)
+    return np.where(admissible, 2 + ttc_kept, np.where(positive, 1, 0)).astype(int)
 
 
 def lanes_gained(scene: Scene, here: str, lanes: list[str | None], target: str | None = None) -> np.ndarray:

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from interact.core.dynamics import StateIndex, center_xy
+from interact.core.roadmap import LaneKind, RoadMap
 from interact.core.types import AgentType, Scene, VehicleParams
 from interact.prediction.base import Prediction
 
@@ -100,3 +101,24 @@ def rear_gap_ok(
     unsafe = (gap < config.min_gap + config.time_headway * np.maximum(u, 0.0)) | (brake > config.safe_decel)
     unsafe &= valid & corridor & (lon < 0) & ~own_follower[None, :, None] & (shift > config.min_shift)[:, None]
     return ~unsafe.any(axis=(1, 2))
+
+
+JUNCTION_STOP_SPEED = 0.5
+"""[m/s] below this an executed candidate counts as stopped (``stops_inside_junction``)."""
+
+
+def stops_inside_junction(states: np.ndarray, road: RoadMap, vehicle: VehicleParams) -> np.ndarray:
+    """(C,) bool: candidate c's executed states (C, T+1, 7) come to a stop (speed < ``JUNCTION_STOP_SPEED``) with the
+    ego's centre inside a junction connector (``LaneKind.CONNECTOR``, the conflict zone), while the ego is not on a
+    connector now. Gap acceptance (ours, the issue's "wait at the entry, never stop inside the zone"): a plan that
+    enters the junction and then stops for priority traffic blocks the crossing traffic and gets stuck where the
+    oncoming cars pass; the plan that waits before the entry stays outside every other movement's path."""
+    connector = np.array([lane.kind == LaneKind.CONNECTOR for lane in road.lanes.values()] + [False])
+    if not connector.any() or len(states) == 0:
+        return np.zeros(len(states), dtype=bool)
+    slots = road.lanes_at(center_xy(states, vehicle))
+    inside = connector[np.where(slots < 0, -1, slots)].any(axis=-1)  # (C, T+1)
+    if inside[0, 0]:
+        return np.zeros(len(states), dtype=bool)  # already inside (every candidate starts at the ego): drive out
+    stopped = np.abs(states[..., StateIndex.SPEED]) < JUNCTION_STOP_SPEED
+    return (inside & stopped).any(axis=-1)
