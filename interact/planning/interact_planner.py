@@ -108,10 +108,12 @@ class InteractConfig:
     """Subtracted from the selection key of a candidate that stops inside a junction connector the ego has not
     entered yet (``safety.stops_inside_junction``; gap acceptance, ours; 0: off): among the plans of the best tier,
     waiting at the entry beats creeping in and stopping in the conflict zone."""
-    ttc_tier_max_decel: float = float("inf")
+    ttc_tier_max_decel: float = 4.05
     """[m/s^2] A candidate whose execution brakes harder than this does not earn the TTC tier of
-    ``strict_selection`` (ours; inf: off): keeping a predicted TTC only by a hard stop broke the comfort bound,
-    while the TTC the constant-velocity forecast of a crossing pedestrian predicted did not happen."""
+    ``strict_selection`` (``selection_tiers``; ours, nuPlan's -4.05 comfort bound; inf: off): keeping a predicted TTC
+    only by a hard stop broke the comfort bound, while the TTC violation the constant-velocity forecast of a
+    crossing pedestrian predicted did not happen. 30 tune jaywalker runs: 0.988 -> 0.996, comfort 0.93 -> 1.00; 80
+    tune runs of every type: 0.871 -> 0.872, comfort 0.99 -> 1.00, at-fault collisions and TTC unchanged."""
     rear_gap: RearGapConfig | None = field(default_factory=RearGapConfig)
     """Rear-gap check of lane-change candidates (``interact.planning.safety``); None disables it (ours)."""
     plan_consistency: bool = True
