@@ -433,28 +433,25 @@ def _clipped_spans(lane: Lane, lo: np.ndarray, hi: np.ndarray) -> list[tuple[flo
     return spans
 
 
-def _vertex_fans(lane: Lane, max_half: float, step: float, start: float, stop: float,
-                 spans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Arc lengths and headings of the fan samples at the interior vertices of ``lane``'s centreline inside the
-    sampled ``spans``: per vertex with heading change dh between its segments, ceil(|dh| max_half / step) headings
-    strictly between the two (so the fan's outer edge, ``max_half`` from the vertex, is sampled every ``step``)."""
+def _vertex_fans(lane: Lane, max_half: float, step: float, spans: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Arc lengths and headings of the fan samples at the interior vertices of ``lane``'s centreline that lie in one
+    of the sampled ``spans`` (arrays of arc lengths): per vertex with heading change dh between its segments,
+    ceil(|dh| max_half / step) headings strictly between the two (so the fan's outer edge, ``max_half`` from the
+    vertex, is sampled every ``step``)."""
     c, arc = lane.centerline, lane.arclength
     if len(c) < 3:
         return np.zeros(0), np.zeros(0)
     d = np.diff(c, axis=0)
     seg = np.arctan2(d[:, 1], d[:, 0])
     turn = wrap_angle(seg[1:] - seg[:-1])
-    out_s, out_h = [], []
-    lo, hi = min(p[0] for p in spans), max(p[-1] for p in spans)
+    out_s, out_h = [np.zeros(0)], [np.zeros(0)]
     for i, dh in enumerate(turn):
         vertex_s = float(arc[i + 1])
-        if abs(dh) < 1e-6 or not (max(start, lo) <= vertex_s <= min(stop, hi)):
+        if abs(dh) < 1e-6 or not any(span[0] <= vertex_s <= span[-1] for span in spans):
             continue
         n = int(np.ceil(abs(dh) * max_half / step))
         out_s.append(np.full(n, vertex_s))
         out_h.append(seg[i] + dh * np.arange(1, n + 1) / (n + 1))
-    if not out_s:
-        return np.zeros(0), np.zeros(0)
     return np.concatenate(out_s), np.concatenate(out_h)
 
 
@@ -489,7 +486,7 @@ def _lane_cells(lane: Lane, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     # The samples take their segment's heading, so at an interior vertex where the centreline turns, the normals
     # jump and leave a wedge uncovered on the outer side (1.4 m of arc at 1.75 m for a 45 deg kink of a junction
     # connector). A fan of samples at the vertex, headings stepping between the two segments', fills it.
-    fan_s, fan_h = _vertex_fans(lane, max_half, step, start, stop, parts)
+    fan_s, fan_h = _vertex_fans(lane, max_half, step, parts)
     if fan_s.size:
         s = np.concatenate([s, fan_s])
         centre = np.concatenate([centre, interpolate_polyline(lane.centerline, lane.arclength, fan_s)[0]])

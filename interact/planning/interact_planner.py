@@ -107,7 +107,9 @@ class InteractConfig:
     junction_stop_penalty: float = 0.0
     """Subtracted from the selection key of a candidate that stops inside a junction connector the ego has not
     entered yet (``safety.stops_inside_junction``; gap acceptance, ours; 0: off): among the plans of the best tier,
-    waiting at the entry beats creeping in and stopping in the conflict zone."""
+    waiting at the entry beats creeping in and stopping in the conflict zone. Off: 0.1 moved 18 tune
+    unprotected turns from 0.977 to 0.975 (after the lane-raster fix the ego no longer stalls inside the junction
+    often enough for it to matter)."""
     ttc_tier_max_decel: float = 4.05
     """[m/s^2] A candidate whose execution brakes harder than this does not earn the TTC tier of
     ``strict_selection`` (``selection_tiers``; ours, nuPlan's -4.05 comfort bound; inf: off): keeping a predicted TTC
