@@ -132,12 +132,14 @@ def _turn_scene(speed: float) -> Scene:
 def test_junction_turn_stays_on_the_road_and_in_direction():
     """Approaching a 10 m-radius 90 deg junction turn at 13.9 m/s: the curvature cap slows the ego so that it
     keeps its lane through the turn (centre within 0.6 m of the centreline), never drives against the lane and
-    keeps nuPlan's yaw-rate comfort bound; it ends up heading north on the exit lane."""
+    keeps nuPlan's yaw-rate comfort bound; within 8 s it ends up heading north on the exit lane (the own lane's
+    Frenet-frame join, ``own_lane_offset_join``, takes the turn at ~5 m/s, below the 6.3 m/s cap, so the 7 s of the
+    Bézier-joined default were 1.2 m short)."""
     scene = _turn_scene(13.9)
     planner = InteractPlanner(FAST)
     state = state_from_ego(scene.ego)
     centreline = scene.map.chain_polyline(scene.route.lane_ids)[0]
-    for t in range(70):
+    for t in range(80):
         result = planner.plan(replace(scene, ego=_ego_state(state), timestep=t))
         assert not result.fell_back, result.error
         state = _step(state, result.trajectory)

@@ -110,12 +110,16 @@ class InteractConfig:
     waiting at the entry beats creeping in and stopping in the conflict zone. Off: 0.1 moved 18 tune
     unprotected turns from 0.977 to 0.975 (after the lane-raster fix the ego no longer stalls inside the junction
     often enough for it to matter)."""
-    ttc_tier_max_decel: float = 4.05
+    ttc_tier_max_decel: float = float("inf")
     """[m/s^2] A candidate whose execution brakes harder than this does not earn the TTC tier of
-    ``strict_selection`` (``selection_tiers``; ours, nuPlan's -4.05 comfort bound; inf: off): keeping a predicted TTC
-    only by a hard stop broke the comfort bound, while the TTC violation the constant-velocity forecast of a
-    crossing pedestrian predicted did not happen. 30 tune jaywalker runs: 0.988 -> 0.996, comfort 0.93 -> 1.00; 80
-    tune runs of every type: 0.871 -> 0.872, comfort 0.99 -> 1.00, at-fault collisions and TTC unchanged."""
+    ``strict_selection`` (``selection_tiers``; ours; inf: off): keeping a predicted TTC only by a hard stop broke the
+    comfort bound, while the TTC violation the constant-velocity forecast of a crossing pedestrian predicted did
+    not happen. At 4.05 (nuPlan's comfort bound): 30 tune jaywalker runs 0.988 -> 0.996, comfort 0.93 -> 1.00; 80
+    tune runs 0.871 -> 0.872; the full cv benchmark all 0.807 -> 0.814, jaywalker 0.989 -> 0.998, comfort 0.95 ->
+    0.97 (docs/results/bench-v8-cv). Off all the same: it also demotes the plans that brake for a tight turn when no
+    TTC is at stake, and the ego then took the constructed 10 m-radius junction turn 1.9 m/s faster, its box 9 cm
+    over the lane edge (``tests/test_planner_closed_loop.py::test_junction_turn_stays_on_the_road_and_in_direction``).
+    Applying it only while some admissible candidate loses the TTC is the next step; not yet benchmarked."""
     rear_gap: RearGapConfig | None = field(default_factory=RearGapConfig)
     """Rear-gap check of lane-change candidates (``interact.planning.safety``); None disables it (ours)."""
     plan_consistency: bool = True
