@@ -171,7 +171,6 @@ def test_comfort_is_one_definition_for_planner_and_metric():
     assert comfortable(states[1], 0.1, 1.5, first=0, last=20)  # the braking lies outside this window
 
 
-
 def test_a_stop_inside_a_junction_connector_is_flagged_only_before_the_ego_enters():
     """Gap acceptance: of two plans from 10 m before a connector, the one that stops 5 m into it is flagged and the
     one that stops 3 m before its entry is not; once the ego is inside, no plan is (it has to drive out)."""

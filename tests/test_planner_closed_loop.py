@@ -132,9 +132,9 @@ def _turn_scene(speed: float) -> Scene:
 def test_junction_turn_stays_on_the_road_and_in_direction():
     """Approaching a 10 m-radius 90 deg junction turn at 13.9 m/s: the curvature cap slows the ego so that it
     keeps its lane through the turn (centre within 0.6 m of the centreline), never drives against the lane and
-    keeps nuPlan's yaw-rate comfort bound; within 8 s it ends up heading north on the exit lane (the own lane's
-    Frenet-frame join, ``own_lane_offset_join``, takes the turn at ~5 m/s, below the 6.3 m/s cap, so the 7 s of the
-    Bézier-joined default were 1.2 m short)."""
+    keeps nuPlan's yaw-rate comfort bound; within 8 s it ends up heading north on the exit lane (with the own lane's
+    Frenet-frame join, ``own_lane_offset_join``, it takes the turn at 4-5 m/s, below the 6.3 m/s cap, and after 7 s
+    was 1.2 m short of that check)."""
     scene = _turn_scene(13.9)
     planner = InteractPlanner(FAST)
     state = state_from_ego(scene.ego)

@@ -92,12 +92,12 @@ class AnchorConfig:
     """b_c [m/s^2] of the curvature cap's look-ahead: how early the ego slows for a turn (ours)."""
     own_lane_offset_join: bool = True
     """Join the ego's own lane along its centreline, shifted sideways by the ego's offset from it, the offset fading
-    with a smoothstep to 0 over the join distance (a Frenet-frame join; ours), instead of a cubic Bezier chord to the
+    with a smoothstep to 0 over the join distance (a Frenet-frame join; ours), instead of a cubic Bézier chord to the
     join point. Where the lane curves from the ego on (a junction connector), the chord keeps straight longer than
     the lane, and plans ran 0.5-0.8 m outside a left turn (tune unprotected-turn s2210). Only where the lane turns by
-    more than ``OFFSET_JOIN_MIN_TURN`` within the join distance; neighbour lanes keep the Bezier. Tune
+    more than ``OFFSET_JOIN_MIN_TURN`` within the join distance; neighbour lanes keep the Bézier. Tune
     unprotected turns (30 runs, after the lane-raster fix of 2026-12-22): 0.937 -> 0.968, at-fault collisions
-    1 -> 0; False is the paper's Bezier join."""
+    1 -> 0; False is the paper's Bézier join."""
     join_max_heading_change: float = 0.35
     """[rad] a join point lies before its lane turns by more than this (about 20 deg; ours: the paper's fixed
     look-ahead times bridged 8 m-radius junction turns); ``inf`` disables."""
