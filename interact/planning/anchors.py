@@ -290,6 +290,9 @@ def candidate_paths(
         s_ego, d_ego = project_to_polyline(start[None, :2], xy, s)
         limit = road.lanes[lane_id].speed_limit or config.fallback_speed_limit
         reach = _turn_distance(xy, s, float(s_ego[0]), config.join_max_heading_change)
+        # Where the own lane curves within this distance, its joins follow the centreline (``offset_join``).
+        curves_within = (_turn_distance(xy, s, float(s_ego[0]), OFFSET_JOIN_MIN_TURN)
+                         if config.own_lane_offset_join and lane_id == here else np.inf)
         used: list[float] = []
         for join_time in config.join_times:
             distance = max(config.min_join_distance, ego.speed * join_time)
@@ -299,8 +302,7 @@ def candidate_paths(
                 continue  # capped joins collapse onto one path
             used.append(distance)
             s_join = float(s_ego[0]) + distance
-            if (config.own_lane_offset_join and lane_id == here
-                    and _turn_distance(xy, s, float(s_ego[0]), OFFSET_JOIN_MIN_TURN) < distance):  # the lane curves
+            if curves_within < distance:
                 curve = offset_join(xy, s, float(s_ego[0]), float(d_ego[0]), s_join)
             else:
                 p_join, h_join = interpolate_polyline(xy, s, np.array([s_join]))
