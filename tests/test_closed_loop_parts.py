@@ -132,6 +132,23 @@ def test_previous_plan_is_retimed_to_the_ego():
     assert out.poses.shape == (81, 3) and out.poses[-1, 0] == pytest.approx(80.6)
 
 
+@pytest.mark.parametrize("blend_steps, converges", [(0, True), (10, False)])
+def test_an_unblended_previous_plan_lets_the_tracker_remove_a_lateral_offset(blend_steps, converges):
+    """Cycle by cycle (re-time the kept plan to the ego, execute one tracker step), an ego 0.5 m beside its plan's
+    path returns to it only when the plan is not blended onto the ego's pose: blended, every reference starts at
+    the ego and the one command executed per cycle sees no error."""
+    from interact.core.control import LQRConfig, track
+
+    poses = np.stack([np.arange(121) * 1.0, np.zeros(121), np.zeros(121)], axis=-1)  # 10 m/s east along y = 0
+    plan = Trajectory(poses, np.full(121, 10.0), np.zeros(121))
+    state = np.array([0.0, 0.5, 0.0, 10.0, 0.0, 0.0, 0.0])
+    for _ in range(40):
+        plan = shifted(plan, state[:3], blend_steps)
+        _, states = track(state, plan.poses[None, :81], VehicleParams(), LQRConfig(), num_steps=1, lags=True)
+        state = states[0, 1]
+    assert (abs(state[1]) < 0.15) == converges, state[1]
+
+
 def test_lanes_gained_toward_the_route():
     scene = make_scene(RoadSpec(num_lanes=3, length=300.0), 0, 60.0, 10.0, goal_lane=2)
     here = scene.map.nearest_lane(np.array([scene.ego.x, scene.ego.y]))[0]
@@ -198,10 +215,13 @@ def test_a_stop_inside_a_junction_connector_is_flagged_only_before_the_ego_enter
 
 def test_a_ttc_kept_only_by_braking_past_the_limit_earns_no_ttc_tier():
     """Strict selection's tiers: admissible with TTC kept 3, admissible 2, a positive discrete score 1, else 0; with
-    ``ttc_max_decel`` a hard stop that keeps the TTC ranks with the admissible plans that do not."""
+    ``ttc_max_decel`` a hard stop that keeps the TTC ranks with the admissible plans that do not, while one loses it."""
     admissible = np.array([True, True, True, False, False])
     ttc_kept = np.array([True, True, False, True, False])
     positive = np.array([True, True, True, True, False])
     min_accel = np.array([-2.0, -6.0, -1.0, -1.0, 0.0])  # candidate 1 keeps its TTC by braking at 6 m/s^2
     np.testing.assert_array_equal(selection_tiers(admissible, ttc_kept, positive, min_accel), [3, 3, 2, 1, 0])
     np.testing.assert_array_equal(selection_tiers(admissible, ttc_kept, positive, min_accel, 4.05), [3, 2, 2, 1, 0])
+    # No admissible candidate loses the TTC: nothing is at stake, and braking hard (for a turn) keeps its tier.
+    kept = np.array([True, True, True, True, False])
+    np.testing.assert_array_equal(selection_tiers(admissible, kept, positive, min_accel, 4.05), [3, 3, 3, 1, 0])

@@ -227,6 +227,30 @@ def test_braking_fallback_follows_the_lane_with_bounded_deceleration():
         corners, scene.map.lanes[lane.successors[0]].polygon).all()
 
 
+@pytest.mark.parametrize("speed, accel", [(12.0, 0.0), (15.0, 1.0)])
+def test_a_jerk_limited_stop_executes_within_the_comfort_bounds_where_the_step_does_not(speed, accel):
+    """The tracker's actuator lags make a 4.05 m/s^2 step overshoot nuPlan's -4.05 bound; the same stop ramped in at
+    6 m/s^3 from the current acceleration to 3.8 m/s^2 stays within every comfort bound, and stops."""
+    from interact.core.comfort import comfortable
+    from interact.core.control import LQRConfig, track
+
+    scene = make_scene(RoadSpec(length=400.0), ego_lane=1, ego_s=30.0, ego_speed=speed)
+    scene = replace(scene, ego=replace(scene.ego, acceleration=accel))
+    step, ramp = pdm_closed.braking_fallbacks(scene, scene.vehicle, 80, (4.05, 3.8), jerks=(np.inf, 6.0))
+    reference = pdm_closed._braking_speeds(speed, 3.8, 80, accel, 6.0)
+    np.testing.assert_allclose(np.diff(reference[:8]) / 0.1, [-0.6, -1.2, -1.8, -2.4, -3.0, -3.6, -3.8])
+    state0 = state_from_ego(scene.ego)
+    past = np.tile(state0, (20, 1))  # 2 s at this speed and acceleration before the stop
+    past[:, 0] -= scene.ego.speed * 0.1 * np.arange(20, 0, -1)
+    executed = {}
+    for name, traj in (("step", step), ("ramp", ramp)):
+        _, states = track(state0, traj.poses[None], scene.vehicle, LQRConfig(), num_steps=80, lags=True)
+        executed[name] = np.concatenate([past, states[0]])
+    ok = {name: bool(comfortable(x, 0.1, scene.vehicle.rear_axle_to_center, 7, -7)) for name, x in executed.items()}
+    assert ok == {"step": False, "ramp": True}
+    assert executed["ramp"][-1, StateIndex.SPEED] < 0.3
+
+
 def test_scene_without_agents_and_speed_limit_switch():
     scene = make_scene(vehicles=[])
     assert scene.agents.num == 0

@@ -104,6 +104,12 @@ class InteractConfig:
     hard_brake_decel: float = 6.0
     """Deceleration [m/s^2] of a second, harder stop among the candidates (ours; the CEM's bound): chosen only
     when nothing more comfortable keeps clear, since comfort ranks below safety in the tiers."""
+    comfort_brake: tuple[float, float] | None = None
+    """(deceleration [m/s^2], jerk [m/s^3]) of a third stop among the candidates (``brake_candidate``), its
+    deceleration ramped in from the ego's current acceleration at that jerk (``pdm_closed._braking_speeds``; ours;
+    None: off). Tracked with the actuator lags, the ``emergency_decel`` step overshoots to -4.3..-4.5 m/s^2 and
+    breaks nuPlan's comfort bounds (-4.05 m/s^2, 4.13 m/s^3); (3.8, 6.0) stays within them from 8-15 m/s, braking
+    at 0 or +1 m/s^2, and stops 1.6-5 m later than the step."""
     junction_stop_penalty: float = 0.0
     """Subtracted from the selection key of a candidate that stops inside a junction connector the ego has not
     entered yet (``safety.stops_inside_junction``; gap acceptance, ours; 0: off): among the plans of the best tier,
@@ -114,12 +120,12 @@ class InteractConfig:
     """[m/s^2] A candidate whose execution brakes harder than this does not earn the TTC tier of
     ``strict_selection`` (``selection_tiers``; ours; inf: off): keeping a predicted TTC only by a hard stop broke the
     comfort bound, while the TTC violation the constant-velocity forecast of a crossing pedestrian predicted did
-    not happen. At 4.05 (nuPlan's comfort bound): 30 tune jaywalker runs 0.988 -> 0.996, comfort 0.93 -> 1.00; 80
-    tune runs 0.871 -> 0.872; the full cv benchmark all 0.807 -> 0.814, jaywalker 0.989 -> 0.998, comfort 0.95 ->
-    0.97 (docs/results/bench-v8-cv). Off all the same: it also demotes the plans that brake for a tight turn when no
-    TTC is at stake, and the ego then took the constructed 10 m-radius junction turn 1.9 m/s faster, its box 9 cm
-    over the lane edge (``tests/test_planner_closed_loop.py::test_junction_turn_stays_on_the_road_and_in_direction``).
-    Applying it only while some admissible candidate loses the TTC is the next step; not yet benchmarked."""
+    not happen. At 4.05 (nuPlan's comfort bound), applied to every candidate: 30 tune jaywalker runs 0.988 -> 0.996,
+    comfort 0.93 -> 1.00; 80 tune runs 0.871 -> 0.872; the full cv benchmark all 0.807 -> 0.814, jaywalker 0.989 ->
+    0.998, comfort 0.95 -> 0.97 (docs/results/bench-v8-cv); but it also demoted the plans that brake for a tight
+    turn when no TTC is at stake, and the ego took the constructed 10 m-radius junction turn 1.9 m/s faster, its box
+    9 cm over the lane edge (``tests/test_planner_closed_loop.py::test_junction_turn_stays_on_the_road_and_in_direction``).
+    ``selection_tiers`` therefore applies it only while some admissible candidate loses the TTC."""
     rear_gap: RearGapConfig | None = field(default_factory=RearGapConfig)
     """Rear-gap check of lane-change candidates (``interact.planning.safety``); None disables it (ours)."""
     plan_consistency: bool = True
@@ -151,6 +157,14 @@ class InteractConfig:
     nuPlan's closed-loop comfort metric itself (``interact.core.comfort``; ours: the jerk of switching plans
     happens where the past meets the candidate, invisible to the PDM score's 4 s window); 0 uses the PDM score's
     comfort term of the candidate alone."""
+    previous_blend_steps: int = 10
+    """Steps [0.1 s] over which the previous plan, re-timed to the ego (``shifted``), is blended onto the ego's pose
+    (ours; with ``plan_consistency``); 0: not blended. Blending every cycle hides the ego's lateral offset from the
+    plan from the tracker (the blended reference starts at the ego, and the one command executed per cycle sees no
+    error; ``tests/test_closed_loop_parts.py``): in tune lane change s2006 the ego drove parallel to its plan 0.5 m
+    off for seconds, and without the blend the lateral part of its 2 s plan error fell from 0.64 to 0.25 m. Kept at
+    10 all the same: over 30 tune lane changes 0 gave 0.945 against 0.959 and a 2 s error of 0.60 against 0.63 m,
+    and in the constructed junction turn the ego then kept an early plan that cut the corner."""
     previous_bonus: float = 0.01
     """Bonus added to the selection key of the previous plan itself (ours; with ``plan_consistency``): a plan
     is kept unless another in its tier is better by this much."""
@@ -352,13 +366,15 @@ class InteractPlanner:
         lanes = [_lane(anchors, i) for i in range(n)] * 2
         controls: list[np.ndarray | None] = [refined_u[i] for i in range(n)] + [None] * n
         if memory is not None:
-            plans.append(shifted(memory.trajectory, state0[:3]))
+            plans.append(shifted(memory.trajectory, state0[:3], cfg.previous_blend_steps))
             kinds.append("previous")
             lanes.append(memory.lane_id)
             controls.append(None)
         if cfg.brake_candidate:
-            stops = braking_fallbacks(scene, vehicle, steps, (cfg.emergency_decel, cfg.hard_brake_decel), cfg.lqr,
-                                      lane_id=here)
+            decels, jerks = (cfg.emergency_decel, cfg.hard_brake_decel), (np.inf, np.inf)
+            if cfg.comfort_brake is not None:
+                decels, jerks = (*decels, cfg.comfort_brake[0]), (*jerks, cfg.comfort_brake[1])
+            stops = braking_fallbacks(scene, vehicle, steps, decels, cfg.lqr, lane_id=here, jerks=jerks)
             plans += stops
             kinds += ["brake"] * len(stops)
             lanes += [here] * len(stops)
@@ -456,10 +472,13 @@ class _Choice:
 def selection_tiers(admissible: np.ndarray, ttc_kept: np.ndarray, positive: np.ndarray, min_accel: np.ndarray,
                     ttc_max_decel: float = float("inf")) -> np.ndarray:
     """(C,) tier of each final candidate in ``strict_selection``: 3 admissible (gates + rear gap) with the discrete
-    TTC kept, and kept without braking harder than ``ttc_max_decel`` [m/s^2] (its executed acceleration ``min_accel``
-    [m/s^2] stays above ``-ttc_max_decel``; ``InteractConfig.ttc_tier_max_decel``); 2 admissible; 1 inadmissible with
-    a positive discrete score (a static-object graze); 0 the rest."""
-    ttc_kept = ttc_kept & (min_accel > -ttc_max_decel)
+    TTC kept; 2 admissible; 1 inadmissible with a positive discrete score (a static-object graze); 0 the rest.
+    While the TTC is at stake (some admissible candidate loses it), tier 3 also asks that the TTC be kept without
+    braking harder than ``ttc_max_decel`` [m/s^2] (the executed acceleration ``min_accel`` [m/s^2] stays above
+    ``-ttc_max_decel``; ``InteractConfig.ttc_tier_max_decel``): a plan that brakes hard for another reason (a tight
+    turn) keeps its tier when no candidate loses the TTC."""
+    if np.any(admissible & ~ttc_kept):
+        ttc_kept = ttc_kept & (min_accel > -ttc_max_decel)
     return np.where(admissible, 2 + ttc_kept, np.where(positive, 1, 0)).astype(int)
 
 
@@ -553,12 +572,13 @@ def reference_trajectory(poses: np.ndarray, start: np.ndarray | None = None, ble
     return Trajectory(poses=poses.copy(), speed=speed, acceleration=acceleration)
 
 
-def shifted(trajectory: Trajectory, start: np.ndarray) -> Trajectory:
+def shifted(trajectory: Trajectory, start: np.ndarray, blend_steps: int = 0) -> Trajectory:
     """The previous cycle's trajectory continued from where the ego is now: re-timed so that its index 0 is the
-    ego's projection ``start`` (3,) on it (nominally one step on; the tracker controls speed, not position, so a
+    ego's projection of ``start`` (3,) on it (nominally one step on; the tracker controls speed, not position, so a
     plan kept on its own clock would run away from a lagging ego), sampled at the same dt (linear in the index,
-    the last step repeated beyond the end) and blended onto the ego's pose over its first second
-    (``reference_trajectory``)."""
+    the last step repeated beyond the end). With ``blend_steps`` > 0 it is blended onto the ego's pose over that many
+    steps (``reference_trajectory``; ``InteractConfig.previous_blend_steps``); 0 keeps the plan's own path, so the
+    tracker sees the ego's lateral offset from it and corrects it."""
     poses = trajectory.poses
     xy = poses[:, :2]
     s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
@@ -573,7 +593,7 @@ def shifted(trajectory: Trajectory, start: np.ndarray) -> Trajectory:
     out = np.stack([np.interp(base, index, xy[:, 0]), np.interp(base, index, xy[:, 1]),
                     np.interp(base, index, heading)], axis=-1)
     out[:, :2] += np.maximum(query - last, 0.0)[:, None] * (xy[-1] - xy[-2])
-    return reference_trajectory(out, start)
+    return reference_trajectory(out, start, blend_steps) if blend_steps > 0 else reference_trajectory(out)
 
 
 def warm_start(anchors: AnchorSet, memory: _Memory | None, horizon: int) -> np.ndarray | None:

@@ -436,9 +436,14 @@ def _path_poses(paths: list[ProposalPath], path_index: np.ndarray, s: np.ndarray
     return out
 
 
-def _braking_speeds(v0: float, decel: float, steps: int) -> np.ndarray:
-    """Speeds (steps+1,) [m/s] of a constant deceleration to standstill: ``max(v0 - decel t, 0)``."""
-    return np.maximum(max(v0, 0.0) - decel * DT * np.arange(steps + 1), 0.0)
+def _braking_speeds(v0: float, decel: float, steps: int, a0: float = 0.0, jerk: float = float("inf")) -> np.ndarray:
+    """Speeds (steps+1,) [m/s] of a stop at ``decel`` [m/s^2]: ``max(v0 - decel t, 0)``, or with a finite ``jerk``
+    [m/s^3] the acceleration ramps from the current ``a0`` down to ``-decel`` at that rate first,
+    ``a_k = max(min(a0, 0) - jerk k dt, -decel)`` (a braking ego keeps its deceleration as the ramp's start)."""
+    if not np.isfinite(jerk):
+        return np.maximum(max(v0, 0.0) - decel * DT * np.arange(steps + 1), 0.0)
+    accel = np.maximum(min(a0, 0.0) - jerk * DT * np.arange(1, steps + 1), -decel)
+    return np.maximum(max(v0, 0.0) + np.concatenate([[0.0], np.cumsum(accel * DT)]), 0.0)
 
 
 def _straight_braking(scene: Scene, vehicle: VehicleParams, steps: int, decel: float) -> Trajectory:
@@ -488,15 +493,20 @@ def braking_fallback(
 
 def braking_fallbacks(
     scene: Scene, vehicle: VehicleParams | None = None, steps: int = 80, decels: tuple[float, ...] = (3.0,),
-    lqr: LQRConfig | None = None, lane_id: str | None = None,
+    lqr: LQRConfig | None = None, lane_id: str | None = None, jerks: tuple[float, ...] | None = None,
 ) -> list[Trajectory]:
     """``braking_fallback`` for several decelerations [m/s^2] at once: one lane look-up (skipped when the caller
     passes the ego's ``current_lane`` as ``lane_id``) and one batched tracker call (the tracker's rows are
     independent, so each equals its own ``braking_fallback``); the fallback of the open-loop stop applies to all
-    of them."""
+    of them. ``jerks`` [m/s^3] (one per deceleration, inf: a step) ramps each stop's deceleration in from the ego's
+    current acceleration (``_braking_speeds``)."""
     vehicle = vehicle or scene.vehicle
     lqr = lqr or LQRConfig()
-    speeds = [_braking_speeds(scene.ego.speed, decel, steps) for decel in decels]
+    jerks = (float("inf"),) * len(decels) if jerks is None else jerks
+    if len(jerks) != len(decels):
+        raise ValueError(f"{len(jerks)} jerks for {len(decels)} decelerations")
+    speeds = [_braking_speeds(scene.ego.speed, decel, steps, scene.ego.acceleration, jerk)
+              for decel, jerk in zip(decels, jerks, strict=True)]
     try:
         lane_id = current_lane(scene) if lane_id is None else lane_id
         if off_route_distance(scene, lane_id) > OFF_ROUTE_DISTANCE:
