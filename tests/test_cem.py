@@ -86,13 +86,15 @@ def test_limit_jerk_clips_step_changes_from_the_current_acceleration():
     np.testing.assert_allclose(out[0], [0.5, 1.0, 0.5, 0.0, -0.5, -1.0])
     np.testing.assert_array_equal(out[1], accel[1])  # already within the limit: unchanged
     assert np.all(np.abs(np.diff(np.concatenate([[[0.0], [0.0]], out], axis=1), axis=1)) <= 0.5 + 1e-12)
+    # Rising limited, falling free: the drop to -3 happens at once.
+    np.testing.assert_allclose(limit_jerk(accel, 0.0, 0.5, np.inf)[0], [0.5, 1.0, -3.0, -3.0, -3.0, -3.0])
 
 
 def test_jerk_limited_refinement_keeps_its_samples_jerk_limited():
     """A target speed far below the current one pulls the optimum toward a hard stop; with ``max_jerk`` every
     refined plan that is not its anchor still changes its acceleration by at most max_jerk * dt per step."""
     controls, states = _anchors()
-    config = CEMConfig(max_jerk=3.0)
+    config = CEMConfig(max_jerk=(3.0, 3.0))
     res = _refine(controls, states, _speed_score(0.0), np.zeros(3), 0, config)
     refined = ~np.all(res.controls == controls, axis=(1, 2))
     assert refined.all()
