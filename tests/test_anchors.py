@@ -11,7 +11,6 @@ from interact.planning.anchors import (
     candidate_paths,
     farthest_point_sampling,
     generate_anchors,
-    limit_travel_rise,
     offset_join,
     speed_profile,
 )
@@ -130,19 +129,3 @@ def test_offset_join_follows_a_curving_lane_from_the_ego_offset_to_its_centrelin
     radius = np.hypot(path[:, 0], path[:, 1] - 10.0)  # distance from the circle's centre
     u = np.linspace(0.0, 1.0, len(path))
     np.testing.assert_allclose(10.0 - radius, 0.6 * (1 - 3 * u**2 + 2 * u**3), atol=1e-3)
-
-
-def test_a_rise_limited_profile_releases_its_brake_gradually_and_is_never_ahead():
-    """IDM brakes from 5 to 3 m/s at 2 m/s^2, then accelerates at 2.5 m/s^2 at once; limited to a 3 m/s^3 rise,
-    the acceleration climbs by at most 0.3 m/s^2 per step, the profile never gets ahead of IDM's, and a profile
-    whose acceleration never rises faster is returned unchanged."""
-    speed = np.concatenate([np.full(10, 5.0), np.linspace(5.0, 3.0, 11)[1:], np.linspace(3.0, 8.0, 21)[1:]])
-    travelled = np.concatenate([[0.0], np.cumsum(speed * 0.1)])
-    out = limit_travel_rise(travelled[None], 5.0, 0.0, 3.0)[0]
-    v = np.diff(out) / 0.1
-    accel = np.diff(np.concatenate([[5.0], v])) / 0.1
-    assert np.diff(np.concatenate([[0.0], accel])).max() <= 0.3 + 1e-9
-    assert np.all(out <= travelled + 1e-9) and out[-1] < travelled[-1] - 0.5
-    np.testing.assert_allclose(out[:21], travelled[:21])  # the braking part is untouched
-    smooth = np.cumsum(np.concatenate([[0.0], np.full(40, 0.5)]))  # 5 m/s throughout
-    np.testing.assert_allclose(limit_travel_rise(smooth[None], 5.0, 0.0, 3.0)[0], smooth)

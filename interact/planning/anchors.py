@@ -45,7 +45,6 @@ from interact.core.dynamics import rollout, state_from_ego
 from interact.core.geometry import interpolate_polyline, polyline_arclength, project_to_polyline
 from interact.core.timing import DT
 from interact.core.types import Scene, VehicleParams
-from interact.planning.cem import limit_jerk
 from interact.planning.paths import centerline_path, current_lane, path_headings
 from interact.planning.pdm_closed import Obstacles, PDMClosedConfig, ProposalPath, generate_proposals, obstacles_from
 from interact.prediction.constant_velocity import ConstantVelocityPredictor
@@ -111,12 +110,6 @@ class AnchorConfig:
     idm_brake_limit: float = 6.0
     """Hardest IDM deceleration [m/s^2] (ours: PDM clips at b = 3 m/s^2, which cannot follow a leader braking
     at 5; 6 is the CEM's bound). b stays ``decel`` in IDM's desired gap, so normal following is unchanged."""
-    max_jerk_rise: float = float("inf")
-    """[m/s^3] With ``speed_model="idm"``, each IDM speed profile's acceleration rises by at most this per second,
-    from the ego's current acceleration (``limit_travel_rise``; ours; inf: off). IDM releases its brake at once when
-    a leader pulls away or leaves the lane; tracked with the actuator lags that flip from -2 to +1.5 m/s^2 executed
-    at 5-6 m/s^3, past nuPlan's 4.13 bound. Only rises are limited, so a limited profile is never faster than IDM's
-    (a_t' = min(a_t, a_{t-1}' + j dt) <= a_t)."""
     one_lane_at_a_time: bool = True
     """Drop the route lane beside the ego as a path unless it is the ego's lane or a neighbour (ours)."""
     admissible_first: bool = True
@@ -255,17 +248,6 @@ def idm_progress(
     return np.concatenate([travelled, tail], axis=1).reshape(len(lanes), targets.shape[1], -1)
 
 
-def limit_travel_rise(travelled: np.ndarray, v0: float, a0: float, max_rise: float) -> np.ndarray:
-    """Arc lengths travelled (..., R+1) [m, from 0] whose step speeds' acceleration rises by at most ``max_rise``
-    [m/s^3] (``AnchorConfig.max_jerk_rise``): the speeds v_t = (s_{t+1} - s_t) / dt after ``v0`` [m/s], their
-    accelerations from ``a0`` [m/s^2] limited by ``cem.limit_jerk`` (rises only), integrated again (speeds >= 0)."""
-    speed = np.diff(travelled, axis=-1) / DT
-    accel = np.diff(np.concatenate([np.full((*speed.shape[:-1], 1), float(v0)), speed], axis=-1), axis=-1) / DT
-    limited = limit_jerk(accel, a0, max_rise * DT, np.inf)
-    speed = np.maximum(float(v0) + np.cumsum(limited * DT, axis=-1), 0.0)
-    return np.concatenate([np.zeros((*speed.shape[:-1], 1)), np.cumsum(speed * DT, axis=-1)], axis=-1)
-
-
 def leader_obstacles(scene: Scene, config: AnchorConfig, vehicle: VehicleParams) -> Obstacles:
     """Leader candidates for the IDM speed model: every agent under a constant-velocity forecast over
     ``config.reference_steps`` (``pdm_closed.obstacles_from``)."""
@@ -400,8 +382,6 @@ def generate_anchors(
         travelled = idm_progress(scene, lanes, kappa[None] * np.array([[limits[lane] for lane in lanes]]).T,
                                  obstacles, config, vehicle)
         s_all = np.concatenate([travelled[lanes.index(lane_id)] for lane_id, *_ in paths])
-        if np.isfinite(config.max_jerk_rise):
-            s_all = limit_travel_rise(s_all, ego.speed, ego.acceleration, config.max_jerk_rise)
     else:
         targets = np.concatenate([kappa * limit for *_, limit in paths])
         _, s_all = speed_profile(ego.speed, targets, config.reference_steps, config.accel, config.decel)
