@@ -5,7 +5,7 @@ import pytest
 
 from interact.core.dynamics import StateIndex, rollout
 from interact.core.types import VehicleParams
-from interact.planning.cem import CEMConfig, limit_jerk, refine, trust_region_penalty
+from interact.planning.cem import CEMConfig, refine, trust_region_penalty
 
 PARAMS = VehicleParams()
 STATE0 = np.array([0.0, 0.0, 0.0, 8.0, 0.0, 0.0, 0.0])
@@ -78,28 +78,3 @@ def test_trust_region_penalty_definition():
     pen = trust_region_penalty(shifted[:, None], states)
     np.testing.assert_allclose(pen, 2.0)
     assert trust_region_penalty(states[:, None], states).max() == 0.0
-
-
-def test_limit_jerk_clips_step_changes_from_the_current_acceleration():
-    accel = np.array([[2.0, 2.0, -3.0, -3.0, -3.0, -3.0], [0.1, 0.2, 0.3, 0.2, 0.1, 0.0]])
-    out = limit_jerk(accel, 0.0, 0.5)
-    np.testing.assert_allclose(out[0], [0.5, 1.0, 0.5, 0.0, -0.5, -1.0])
-    np.testing.assert_array_equal(out[1], accel[1])  # already within the limit: unchanged
-    assert np.all(np.abs(np.diff(np.concatenate([[[0.0], [0.0]], out], axis=1), axis=1)) <= 0.5 + 1e-12)
-    # Rising limited, falling free: the drop to -3 happens at once.
-    np.testing.assert_allclose(limit_jerk(accel, 0.0, 0.5, np.inf)[0], [0.5, 1.0, -3.0, -3.0, -3.0, -3.0])
-
-
-def test_jerk_limited_refinement_keeps_its_samples_jerk_limited():
-    """A target speed far below the current one pulls the optimum toward a hard stop; with ``max_jerk`` every
-    refined plan that is not its anchor still changes its acceleration by at most max_jerk * dt per step."""
-    controls, states = _anchors()
-    config = CEMConfig(max_jerk=(3.0, 3.0))
-    res = _refine(controls, states, _speed_score(0.0), np.zeros(3), 0, config)
-    refined = ~np.all(res.controls == controls, axis=(1, 2))
-    assert refined.all()
-    steps = np.diff(np.concatenate([np.zeros((3, 1)), res.controls[:, :, 0]], axis=1), axis=1)
-    assert np.abs(steps).max() <= 0.3 + 1e-9
-    free = _refine(controls, states, _speed_score(0.0), np.zeros(3), 0)
-    free_steps = np.diff(np.concatenate([np.zeros((3, 1)), free.controls[:, :, 0]], axis=1), axis=1)
-    assert np.abs(free_steps).max() > 0.3  # without the limit the samples step

@@ -39,12 +39,14 @@ VARIANTS = {
     "no-forecast-beside": {"safety_forecast_beside": 0.0},
     "no-closed-route-skip": {"skip_closed_route_lane": False},
     "no-own-lane-offset-join": {"anchors": {"own_lane_offset_join": False}},
-    "ttc-tier-decel": {"ttc_tier_max_decel": 4.05},
+    "no-ttc-tier-decel": {"ttc_tier_max_decel": float("inf")},
+    "no-comfort-brake": {"comfort_brake": None},
+    "previous-unblended": {"previous_blend_steps": 0},
     "junction-stop": {"junction_stop_penalty": 0.1},
 }
 """Variant name -> the ``InteractConfig`` fields it changes, ``anchors`` as the ``AnchorConfig`` fields it changes
 (None: ``InteractConfig.paper()``; no-curvature-cap drops both the speed cap and the turn-capped joins;
-ttc-tier-decel and junction-stop turn on switches that are off by default)."""
+previous-unblended and junction-stop move a value away from its default)."""
 
 
 def make_config(variant: str):

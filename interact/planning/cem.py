@@ -8,7 +8,6 @@ over control sequences u in R^{T x 2} (acceleration, steering rate) with a diago
 
     mu^(0) = u_i^anc,   sigma^(0) = rho (u_max - u_min) / 2                                    (Eq. 7)
     u^(k,j) = clip(mu^(k) + sigma^(k) * eps^(k,j)),  eps ~ unit-variance 1/f^beta noise          (Eq. 8)
-    (optionally the acceleration's step changes then limited, ``CEMConfig.max_jerk``)
     mu^(k+1) = mean(elites),  sigma^(k+1) = std(elites)                                        (Eq. 9)
 
 and return the best sample seen over all iterations, ``tau_i* = BM(u_i*)`` (Eq. 10). The anchor
@@ -22,8 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from interact.core.dynamics import StateIndex, center_xy, rollout
-from interact.core.timing import DT
+from interact.core.dynamics import center_xy, rollout
 from interact.core.types import VehicleParams
 from interact.planning.noise import colored_noise
 
@@ -50,11 +48,6 @@ class CEMConfig:
     -4.05 comfort limit, 0.8 rad/s covers urban turns)."""
     u_max: tuple[float, float] = (3.0, 0.8)
     """Upper control bounds: acceleration [m/s^2], steering rate [rad/s] (our choice, see u_min)."""
-    max_jerk: tuple[float, float] = (float("inf"), float("inf"))
-    """[m/s^3] (rising, falling): each sample's acceleration rises by at most ``max_jerk[0] * dt`` and falls by at
-    most ``max_jerk[1] * dt`` per step, starting from the ego's current acceleration (``limit_jerk``, after the clip
-    of Eq. 8; ours; inf: off, the paper's Eq. 8). nuPlan's comfort bound is 4.13 m/s^3 on the executed
-    longitudinal jerk; a sample that steps its acceleration breaks it however well it scores."""
 
 
 @dataclass(frozen=True)
@@ -74,20 +67,6 @@ class CEMResult:
     history: np.ndarray = field(repr=False)
     samples_xy: np.ndarray | None = field(default=None, repr=False)
     elite_mask: np.ndarray | None = field(default=None, repr=False)
-
-
-def limit_jerk(accel: np.ndarray, accel0: float, max_rise: float, max_fall: float | None = None) -> np.ndarray:
-    """Accelerations (..., T) [m/s^2] with every step change clipped to [-``max_fall``, ``max_rise``] [m/s^2]
-    (``max_fall`` defaults to ``max_rise``), the first one relative to ``accel0``, sequentially:
-    a_t' = clip(a_t, a_{t-1}' - max_fall, a_{t-1}' + max_rise). Where the input already keeps the limits it is
-    returned unchanged."""
-    max_fall = max_rise if max_fall is None else max_fall
-    out = np.array(accel, dtype=float)
-    previous = np.full(out.shape[:-1], float(accel0))
-    for t in range(out.shape[-1]):
-        previous = np.clip(out[..., t], previous - max_fall, previous + max_rise)
-        out[..., t] = previous
-    return out
 
 
 def trust_region_penalty(states: np.ndarray, anchor_states: np.ndarray) -> np.ndarray:
@@ -136,9 +115,6 @@ def refine(
         # Noise is drawn per control dimension along the horizon (time is the last axis).
         eps = colored_noise(config.beta, (n_anchor, config.population, 2, horizon), rng).transpose(0, 1, 3, 2)
         samples = np.clip(mean[:, None] + std[:, None] * eps, u_min, u_max)  # (N, P, T, 2)
-        if np.isfinite(config.max_jerk).any():
-            rise, fall = config.max_jerk
-            samples[..., 0] = limit_jerk(samples[..., 0], state0[StateIndex.ACCEL], rise * DT, fall * DT)
         states = rollout(state0, samples, vehicle)
         j = objective(states)
         elite_idx = np.argsort(-j, axis=1)[:, : config.elites]

@@ -104,25 +104,29 @@ class InteractConfig:
     hard_brake_decel: float = 6.0
     """Deceleration [m/s^2] of a second, harder stop among the candidates (ours; the CEM's bound): chosen only
     when nothing more comfortable keeps clear, since comfort ranks below safety in the tiers."""
-    comfort_brake: tuple[float, float] | None = None
+    comfort_brake: tuple[float, float] | None = (3.8, 6.0)
     """(deceleration [m/s^2], jerk [m/s^3]) of a third stop among the candidates (``brake_candidate``), its
     deceleration ramped in from the ego's current acceleration at that jerk (``pdm_closed._braking_speeds``; ours;
-    None: off). Tracked with the actuator lags, the ``emergency_decel`` step overshoots to -4.3..-4.5 m/s^2 and
-    breaks nuPlan's comfort bounds (-4.05 m/s^2, 4.13 m/s^3); (3.8, 6.0) stays within them from 8-15 m/s, braking
-    at 0 or +1 m/s^2, and stops 1.6-5 m later than the step."""
+    None: off). Tracked with the actuator lags, the ``emergency_decel`` step overshoots to -4.1..-4.5 m/s^2 from
+    12-15 m/s and breaks nuPlan's comfort bounds (-4.05 m/s^2, 4.13 m/s^3); (3.8, 6.0) stays within them from 8-15
+    m/s, braking at -1, 0 or +1 m/s^2, and stops 1.2-4.2 m later than the step
+    (``tests/test_pdm_closed.py::test_a_jerk_limited_stop_executes_within_the_comfort_bounds_where_the_step_does_not``).
+    Measured together with ``ttc_tier_max_decel`` (docs/planning.md)."""
     junction_stop_penalty: float = 0.0
     """Subtracted from the selection key of a candidate that stops inside a junction connector the ego has not
     entered yet (``safety.stops_inside_junction``; gap acceptance, ours; 0: off): among the plans of the best tier,
     waiting at the entry beats creeping in and stopping in the conflict zone. Off: 0.1 moved 18 tune
     unprotected turns from 0.977 to 0.975 (after the lane-raster fix the ego no longer stalls inside the junction
     often enough for it to matter)."""
-    ttc_tier_max_decel: float = float("inf")
-    """[m/s^2] A candidate whose execution brakes harder than this does not earn the TTC tier of
-    ``strict_selection`` (``selection_tiers``; ours; inf: off): keeping a predicted TTC only by a hard stop broke the
-    comfort bound, while the TTC violation the constant-velocity forecast of a crossing pedestrian predicted did
-    not happen. At 4.05 (nuPlan's comfort bound), applied to every candidate: 30 tune jaywalker runs 0.988 -> 0.996,
-    comfort 0.93 -> 1.00; 80 tune runs 0.871 -> 0.872; the full cv benchmark all 0.807 -> 0.814, jaywalker 0.989 ->
-    0.998, comfort 0.95 -> 0.97 (docs/results/bench-v8-cv); but it also demoted the plans that brake for a tight
+    ttc_tier_max_decel: float = 4.05
+    """[m/s^2] While some admissible candidate loses the TTC, a candidate whose execution brakes harder than this
+    does not earn the TTC tier of ``strict_selection`` (``selection_tiers``; ours; inf: off): keeping a predicted TTC
+    only by a hard stop broke the comfort bound, while the TTC violation the constant-velocity forecast of a
+    crossing pedestrian predicted did not happen. With ``comfort_brake`` (a stop within the bound that can keep the
+    TTC), on the 180 tune runs of docs/planning.md: mean 0.878 -> 0.879, jaywalker 0.988 -> 0.997, no at-fault
+    collision either way. Applied to every candidate (before the rule above and the comfortable stop existed) it
+    gave 30 tune jaywalker runs 0.988 -> 0.996 and the full cv benchmark all 0.807 -> 0.814 (jaywalker 0.989 ->
+    0.998, comfort 0.95 -> 0.97; docs/results/bench-v8-cv), but it also demoted the plans that brake for a tight
     turn when no TTC is at stake, and the ego took the constructed 10 m-radius junction turn 1.9 m/s faster, its box
     9 cm over the lane edge (``tests/test_planner_closed_loop.py::test_junction_turn_stays_on_the_road_and_in_direction``).
     ``selection_tiers`` therefore applies it only while some admissible candidate loses the TTC."""
@@ -185,7 +189,7 @@ class InteractConfig:
                    safety_forecast=False,
                    execution_consistent=False, brake_candidate=False, rear_gap=None, plan_consistency=False,
                    lane_hysteresis=0.0, previous_bonus=0.0, goal_lane_bonus=0.0, discomfort_penalty=0.0,
-                   consistency_weight=0.0)
+                   consistency_weight=0.0, comfort_brake=None, ttc_tier_max_decel=float("inf"))
 
 
 @dataclass(frozen=True)
@@ -354,7 +358,7 @@ class InteractPlanner:
         """Tiered selection by the discrete PDM score of the executed candidates (``InteractConfig.strict_selection``).
 
         Candidates: the N refined plans (as extended 8 s references), their N anchors (their references), the
-        previous plan re-timed to the ego (``plan_consistency``, ``shifted``) and two controlled stops
+        previous plan re-timed to the ego (``plan_consistency``, ``shifted``) and the controlled stops
         (``brake_candidate``). Each is tracked from ``state0`` (with the tracker's lags when
         ``execution_consistent``) and scored under the prediction of its own anchor (the extra candidates under
         that of the anchor nearest to them); the tiers, keys and the emergency rule are ``strict_selection``'s."""
