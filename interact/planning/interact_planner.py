@@ -152,10 +152,12 @@ class InteractConfig:
     ``output_steps`` of driving (``bonus_target``, ``static_ahead_on_lane``; ours): in a construction zone whose
     cones close the route lane, the ego has left the route to pass them, and the bonus pulled its plans back
     toward the cones."""
-    discomfort_penalty: float = 0.1
+    discomfort_penalty: float = 0.3
     """Subtracted from the selection key of a candidate whose executed trajectory, after the ego's last
     ``comfort_history_steps`` states, breaks a discrete comfort bound (ours: comfort is a preference below the
-    safety tiers; one jerk anywhere costs a run its whole comfort term, 2/16 of the score)."""
+    safety tiers; one jerk anywhere costs a run its whole comfort term, 2/16 of the score, while a cycle of a slower
+    plan costs a little progress). 0.3 instead of 0.1, on the 180 tune runs of docs/planning.md: unprotected-turn
+    0.968 -> 0.972 (comfort breaks 4 -> 3), every other type unchanged."""
     comfort_history_steps: int = 15
     """Ego states of past cycles (with ``plan_consistency``) prepended to each candidate for its comfort, judged by
     nuPlan's closed-loop comfort metric itself (``interact.core.comfort``; ours: the jerk of switching plans
