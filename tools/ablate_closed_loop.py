@@ -39,6 +39,8 @@ VARIANTS = {
     "no-forecast-beside": {"safety_forecast_beside": 0.0},
     "no-closed-route-skip": {"skip_closed_route_lane": False},
     "no-own-lane-offset-join": {"anchors": {"own_lane_offset_join": False}},
+    "default-2026-12-22": {"comfort_brake": None, "ttc_tier_max_decel": float("inf"), "discomfort_penalty": 0.1},
+    "discomfort-0.1": {"discomfort_penalty": 0.1},
     "no-ttc-tier-decel": {"ttc_tier_max_decel": float("inf")},
     "no-comfort-brake": {"comfort_brake": None},
     "previous-unblended": {"previous_blend_steps": 0},
@@ -109,12 +111,19 @@ def main() -> None:
     parser.add_argument("--suite", default="tune")
     parser.add_argument("--limit-types", default=None, help="comma-separated scenario types to keep")
     parser.add_argument("--ids", default=None, help="comma-separated scenario ids (any tuning id) instead of --suite")
+    parser.add_argument("--tune-per-type", type=int, default=None,
+                        help="instead of --suite: tuning scenarios 0..N-1 of every type but parked-vehicle")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     types = None if args.limit_types is None else set(args.limit_types.split(","))
     ids = [s.id for s in SUITES[args.suite] if types is None or s.key.type in types]
+    if args.tune_per_type is not None:
+        from interact.sim.scenarios import SEED_BASE, tuning_scenario_id
+
+        ids = [tuning_scenario_id(kind, n) for kind in SEED_BASE if kind != "parked-vehicle"
+               for n in range(args.tune_per_type) if types is None or kind in types]
     if args.ids is not None:
         ids = [i for i in args.ids.split(",") if types is None or parse_scenario_id(i).type in types]
     variants = args.variants.split(",")

@@ -169,8 +169,9 @@ class InteractConfig:
     plan from the tracker (the blended reference starts at the ego, and the one command executed per cycle sees no
     error; ``tests/test_closed_loop_parts.py``): in tune lane change s2006 the ego drove parallel to its plan 0.5 m
     off for seconds, and without the blend the lateral part of its 2 s plan error fell from 0.64 to 0.25 m. Kept at
-    10 all the same: over 30 tune lane changes 0 gave 0.945 against 0.959 and a 2 s error of 0.60 against 0.63 m,
-    and in the constructed junction turn the ego then kept an early plan that cut the corner."""
+    10 all the same: over the 180 tune runs of docs/planning.md 0 left the mean 2 s error at 0.64-0.65 m, cost the
+    lane changes 0.959 -> 0.945 and two more comfort breaks, and in the constructed junction turn the ego kept an
+    early plan that cut the corner."""
     previous_bonus: float = 0.01
     """Bonus added to the selection key of the previous plan itself (ours; with ``plan_consistency``): a plan
     is kept unless another in its tier is better by this much."""
