@@ -45,7 +45,7 @@ def test_killed_and_timed_out_ray_tasks_cost_their_scenarios_only(tmp_path):
     run_benchmark(out_dir=tmp_path, ray_address="local", factory=faulty_factory, timeout=30.0,
                   **{**RUN, "planners": ["pdm-closed"], "limit": 3})
     good, killed, hung = read_results(tmp_path / "results.parquet")
-    assert good["status"] == OK and good["score"] > 0
+    assert good["status"] == OK and good["score"] > 0, good["error"]
     assert killed["status"] == hung["status"] == FAILED and killed["score"] == hung["score"] == 0.0
     assert "worker process died while running this task (WorkerCrashedError" in killed["error"]
     assert hung["error"].startswith("timed out: still running after 30 s")
