@@ -128,7 +128,8 @@ class InteractConfig:
     gave 30 tune jaywalker runs 0.988 -> 0.996 and the full cv benchmark all 0.807 -> 0.814 (jaywalker 0.989 ->
     0.998, comfort 0.95 -> 0.97; docs/results/bench-v8-cv), but it also demoted the plans that brake for a tight
     turn when no TTC is at stake, and the ego took the constructed 10 m-radius junction turn 1.9 m/s faster, its box
-    9 cm over the lane edge (``tests/test_planner_closed_loop.py::test_junction_turn_stays_on_the_road_and_in_direction``).
+    9 cm over the lane edge
+    (``tests/test_planner_closed_loop.py::test_junction_turn_stays_on_the_road_and_in_direction``).
     ``selection_tiers`` therefore applies it only while some admissible candidate loses the TTC."""
     rear_gap: RearGapConfig | None = field(default_factory=RearGapConfig)
     """Rear-gap check of lane-change candidates (``interact.planning.safety``); None disables it (ours)."""
