@@ -565,11 +565,11 @@ def _nearest_rows(states: np.ndarray, anchor_states: np.ndarray) -> np.ndarray:
 
 def reference_trajectory(poses: np.ndarray, start: np.ndarray | None = None, blend_steps: int = 10) -> Trajectory:
     """A ``Trajectory`` of reference poses (T+1, 3): speeds and accelerations by finite differences (the tracker
-    reads only the poses). With ``start`` (the ego's rear-axle pose (3,)), the offset ``start - poses[0]`` is
-    added with a weight falling linearly from 1 to 0 over ``blend_steps``, so the trajectory starts exactly at the
-    ego and joins the reference after 1 s."""
+    reads only the poses). With ``start`` (the ego's rear-axle pose (3,)) and ``blend_steps`` > 0, the offset
+    ``start - poses[0]`` is added with a weight falling linearly from 1 to 0 over ``blend_steps``, so the trajectory
+    starts exactly at the ego and joins the reference after that many steps (1 s by default)."""
     poses = np.array(poses, dtype=float)
-    if start is not None:
+    if start is not None and blend_steps > 0:
         offset = np.asarray(start, dtype=float) - poses[0]
         offset[2] = wrap_angle(offset[2])
         weight = np.clip(1.0 - np.arange(len(poses)) / blend_steps, 0.0, 1.0)
@@ -601,7 +601,7 @@ def shifted(trajectory: Trajectory, start: np.ndarray, blend_steps: int = 0) -> 
     out = np.stack([np.interp(base, index, xy[:, 0]), np.interp(base, index, xy[:, 1]),
                     np.interp(base, index, heading)], axis=-1)
     out[:, :2] += np.maximum(query - last, 0.0)[:, None] * (xy[-1] - xy[-2])
-    return reference_trajectory(out, start, blend_steps) if blend_steps > 0 else reference_trajectory(out)
+    return reference_trajectory(out, start, blend_steps)
 
 
 def warm_start(anchors: AnchorSet, memory: _Memory | None, horizon: int) -> np.ndarray | None:
